@@ -1,0 +1,81 @@
+"""Sizes of the geometric pathway (VGGT-style), shared by the Flax model and the PyTorch reference.
+
+Pure Python (no jax, no torch) so that `convert/` and the configs can import it anywhere.
+`GeometryConfig()` is VGGT-1B; `GeometryConfig.tiny()` is the test size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+
+@dataclasses.dataclass(frozen=True)
+class GeometryConfig:
+  """Shape of the VGGT-style geometric transformer and its heads.
+
+  Defaults are VGGT-1B (facebook/VGGT-1B). Head dims must be divisible by 4: the 2D RoPE rotates
+  two halves (y, x) with rotate-half inside each.
+  """
+
+  img_size: int = 518  # the DINOv2 pos-embed grid is img_size // patch_size per side (37 for 518 / 14)
+  patch_size: int = 14
+  embed_dim: int = 1024
+  # DINOv2 ViT-L/14 with registers (the patch embedder).
+  dino_depth: int = 24
+  dino_heads: int = 16
+  dino_mlp_ratio: float = 4.0
+  dino_registers: int = 4
+  # Aggregator: `depth` frame blocks alternating with `depth` global blocks.
+  depth: int = 24
+  num_heads: int = 16
+  mlp_ratio: float = 4.0
+  num_register_tokens: int = 4
+  rope_base: float = 100.0
+  layerscale_init: float = 0.01
+  # Aggregator outputs the DPT heads read; the camera head reads the last block's output.
+  dpt_layers: tuple[int, ...] = (4, 11, 17, 23)
+  # Camera head: a trunk of blocks at 2 * embed_dim over the frames' camera tokens.
+  camera_trunk_depth: int = 4
+  camera_heads: int = 16
+  camera_iters: int = 4
+  # DPT heads.
+  dpt_features: int = 256
+  dpt_out_channels: tuple[int, ...] = (256, 512, 1024, 1024)
+  # Which heads exist (the track head is never built: I-Perceive does not use it).
+  camera_head: bool = True
+  depth_head: bool = True
+  point_head: bool = True
+
+  def __post_init__(self):
+    if self.embed_dim % self.num_heads or (self.embed_dim // self.num_heads) % 4:
+      raise ValueError(f"embed_dim {self.embed_dim} / num_heads {self.num_heads} must give a head dim divisible by 4")
+    if len(self.dpt_layers) != 4 or len(self.dpt_out_channels) != 4:
+      raise ValueError("the DPT head reads exactly 4 aggregator layers with 4 output widths")
+    if max(self.dpt_layers) >= self.depth or min(self.dpt_layers) < 0:
+      raise ValueError(f"dpt_layers {self.dpt_layers} must lie in [0, depth={self.depth})")
+
+  @property
+  def patch_grid(self) -> int:
+    """Side of the square grid DINOv2's learned position embedding is stored at."""
+    return self.img_size // self.patch_size
+
+  @property
+  def patch_start_idx(self) -> int:
+    """Index of the first patch token in a frame: after 1 camera token and the register tokens."""
+    return 1 + self.num_register_tokens
+
+  @property
+  def kept_layers(self) -> tuple[int, ...]:
+    """Aggregator layers whose outputs the heads read (DPT levels, then the last for the camera)."""
+    return tuple(sorted(set(self.dpt_layers) | {self.depth - 1}))
+
+  @classmethod
+  def tiny(cls, **overrides) -> "GeometryConfig":
+    """A few-layer, narrow model that keeps every structural feature of VGGT-1B (for tests)."""
+    base = dict(
+        img_size=518, patch_size=14, embed_dim=32, dino_depth=2, dino_heads=2, depth=4, num_heads=2,
+        dpt_layers=(0, 1, 2, 3), camera_trunk_depth=2, camera_heads=2, dpt_features=16,
+        dpt_out_channels=(8, 16, 32, 32),
+    )
+    base.update(overrides)
+    return cls(**base)

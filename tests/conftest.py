@@ -1,0 +1,15 @@
+"""Test-wide settings. Runs before any test module imports jax.
+
+CPU only, float32 matmuls at full precision so parity tests compare like with like. Tests that need
+8 devices start a subprocess with XLA_FLAGS=--xla_force_host_platform_device_count=8 (see
+tests/helpers.py) instead of changing this process.
+"""
+
+import os
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_default_matmul_precision", "highest")
