@@ -1,0 +1,331 @@
+"""Keys and values of chosen Qwen3-VL decoder layers, captured from transformers with forward hooks.
+
+For decoder layer l, with h the output of its `input_layernorm` (specs/qwen3vl.md section 3):
+  K = k_norm(k_proj(h))  [B, S, kv_heads, head_dim]   (per-head RMSNorm, *before* M-RoPE)
+  V = v_proj(h)          [B, S, kv_heads, head_dim]
+without the GQA repeat. These are what the fusion cross-attends to (paper eq. 1-2), and they carry no
+absolute M-RoPE position, so the geometric model can give them its own 2D/1D rotary positions. The
+model's KV cache would hold rotated keys instead; tests check cache == M-RoPE(our K).
+
+The prompt is Qwen3-VL's chat-template rendering of one user turn holding every observed frame in
+order and then the instruction JSON (no system prompt, no generation prompt: tokens after the
+instruction cannot change its KV in a causal model):
+  <|im_start|>user\\n<|vision_start|><|image_pad|><|vision_end|>...(one per frame){instruction}<|im_end|>\\n
+and the processor expands each <|image_pad|> into the frame's h * w tokens (row-major). Slices:
+frame i = [s_i, s_i + h_i w_i) with s_i one past the i-th <|vision_start|>; instruction = one past the
+last <|vision_end|> up to (not including) the next <|im_end|>.
+
+Only the base `Qwen3VLModel` runs (no LM head), and the forward stops right after the last chosen
+layer's V projection, so later layers are never computed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Sequence
+
+import ml_dtypes
+import numpy as np
+import torch
+from transformers import AutoTokenizer, Qwen3VLForConditionalGeneration
+from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+from transformers.models.qwen3_vl.processing_qwen3_vl import Qwen3VLProcessor
+
+from ipjax.vlm.image_policy import VLMImagePolicy
+
+DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32}
+
+
+class VLMError(ValueError):
+  """A VLM folder or an input that cannot be used; the message names what and why."""
+
+
+class NoVideoQwen3VLProcessor(Qwen3VLProcessor):
+  """Qwen3VLProcessor without a video processor.
+
+  The video processor needs torchvision, whose PyPI wheel does not import beside a CPU-only torch;
+  images only need the PIL-backed image processor. The base class refuses `video_processor=None`.
+  """
+
+  def check_argument_for_proper_class(self, argument_name, argument):
+    if argument_name == "video_processor" and argument is None:
+      return None
+    return super().check_argument_for_proper_class(argument_name, argument)
+
+
+@dataclasses.dataclass(frozen=True)
+class SpecialIds:
+  image_pad: int
+  vision_start: int
+  vision_end: int
+  im_end: int
+
+
+@dataclasses.dataclass
+class VLM:
+  """A loaded Qwen3-VL: the base model (eval, no LM head) and what is needed to feed it."""
+
+  model: torch.nn.Module  # transformers Qwen3VLModel
+  processor: NoVideoQwen3VLProcessor
+  policy: VLMImagePolicy
+  ids: SpecialIds
+  device: torch.device
+  dtype: torch.dtype
+
+  @property
+  def text_config(self):
+    return self.model.config.text_config
+
+  @property
+  def num_layers(self) -> int:
+    return int(self.text_config.num_hidden_layers)
+
+  @property
+  def kv_heads(self) -> int:
+    return int(self.text_config.num_key_value_heads)
+
+  @property
+  def head_dim(self) -> int:
+    return int(self.text_config.head_dim)
+
+
+def _check_folder(path: str) -> None:
+  if not os.path.isdir(path):
+    raise VLMError(f"--vlm {path}: not a folder (a local Hugging Face Qwen3-VL folder is needed; nothing is "
+                   f"downloaded)")
+  for name in ("config.json", "tokenizer_config.json", "preprocessor_config.json"):
+    if not os.path.isfile(os.path.join(path, name)):
+      raise VLMError(f"--vlm {path}: {name} is missing")
+
+
+def load_processor(path: str) -> NoVideoQwen3VLProcessor:
+  """Tokenizer + PIL image processor from a local Qwen3-VL folder (real or `ipjax.vlm.tiny`)."""
+  _check_folder(path)
+  tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True)
+  image_processor = Qwen2VLImageProcessorPil.from_pretrained(path, local_files_only=True)
+  return NoVideoQwen3VLProcessor(image_processor, tokenizer, None)
+
+
+def special_ids(processor) -> SpecialIds:
+  tok = processor.tokenizer
+  ids = SpecialIds(image_pad=int(processor.image_token_id), vision_start=int(processor.vision_start_token_id),
+                   vision_end=int(processor.vision_end_token_id),
+                   im_end=int(tok.convert_tokens_to_ids("<|im_end|>")))
+  if ids.im_end == tok.unk_token_id:
+    raise VLMError("the tokenizer has no <|im_end|> token; is this a Qwen3-VL folder?")
+  return ids
+
+
+def policy_for(processor, max_tokens: int = 256, min_tokens: int = 64) -> VLMImagePolicy:
+  """The image policy with the processor's own pixels-per-token (patch_size x merge_size)."""
+  ip = processor.image_processor
+  return VLMImagePolicy(max_tokens=max_tokens, min_tokens=min_tokens, factor=int(ip.patch_size * ip.merge_size))
+
+
+def load_vlm(path: str, device: str = "cpu", dtype: str = "bf16", max_tokens: int = 256,
+             min_tokens: int = 64) -> VLM:
+  """Loads a local Qwen3-VL folder (no download) for KV extraction.
+
+  device: "cpu", "cuda" or "cuda:N". dtype: "bf16" or "fp32" (the compute dtype; storage is bf16 anyway).
+  """
+  if dtype not in DTYPES:
+    raise VLMError(f"--dtype {dtype}: use one of {sorted(DTYPES)}")
+  processor = load_processor(path)
+  full = Qwen3VLForConditionalGeneration.from_pretrained(path, dtype=DTYPES[dtype], local_files_only=True)
+  if full.config.model_type != "qwen3_vl":
+    raise VLMError(f"--vlm {path}: model_type {full.config.model_type!r}, expected 'qwen3_vl'")
+  model = full.model.to(torch.device(device)).eval()  # the base model; the LM head is dropped with `full`
+  del full
+  ids = special_ids(processor)
+  cfg = model.config
+  if (cfg.image_token_id, cfg.vision_start_token_id, cfg.vision_end_token_id) != \
+      (ids.image_pad, ids.vision_start, ids.vision_end):
+    raise VLMError(f"--vlm {path}: config token ids (image {cfg.image_token_id}, vision_start "
+                   f"{cfg.vision_start_token_id}, vision_end {cfg.vision_end_token_id}) disagree with the tokenizer")
+  return VLM(model=model, processor=processor, policy=policy_for(processor, max_tokens, min_tokens), ids=ids,
+             device=torch.device(device), dtype=DTYPES[dtype])
+
+
+def build_prompt(processor, num_frames: int, instruction: str) -> str:
+  """One user turn: every frame's image placeholder in order, then the instruction (module docstring)."""
+  frame = processor.vision_start_token + processor.image_token + processor.vision_end_token
+  return f"<|im_start|>user\n{frame * num_frames}{instruction}<|im_end|>\n"
+
+
+def check_instruction(processor, instruction: str) -> str | None:
+  """Why an instruction string cannot go into the prompt, or None if it can."""
+  if not isinstance(instruction, str) or not instruction.strip():
+    return "empty instruction"
+  for tok in processor.tokenizer.all_special_tokens + [processor.image_token, processor.vision_start_token,
+                                                      processor.vision_end_token, "<|im_start|>", "<|im_end|>"]:
+    if tok and tok in instruction:
+      return f"instruction contains the special token {tok}"
+  return None
+
+
+def prepare_inputs(vlm: VLM, items: Sequence[tuple[np.ndarray, str]]):
+  """Processor outputs for a batch of (frames uint8 [F, H, W, 3], instruction) pairs, padded on the right.
+
+  Right padding keeps every valid token at the same index and (causal attention, M-RoPE positions from
+  the attention mask) with the same KV as when the sample runs alone.
+  """
+  texts, images = [], []
+  for frames, instruction in items:
+    texts.append(build_prompt(vlm.processor, len(frames), instruction))
+    images.extend(np.ascontiguousarray(f) for f in frames)
+  return vlm.processor(text=texts, images=images, padding=True, padding_side="right", return_tensors="pt",
+                       size=vlm.policy.processor_size(), input_data_format="channels_last")
+
+
+@dataclasses.dataclass
+class TokenLayout:
+  """Where one sample's frames and instruction sit in its token sequence."""
+
+  frame_start: np.ndarray  # int64 [F]: index of each frame's first image token
+  grid: np.ndarray  # int32 [F, 2]: (h, w) LLM-token grid of each frame, row-major in the sequence
+  text: tuple[int, int]  # [start, end) of the instruction tokens
+
+  def image_index(self) -> np.ndarray:
+    """int64 [F, T] token indices of each frame (all frames of a sample share one grid, so one T)."""
+    t = self.grid[:, 0] * self.grid[:, 1]
+    if np.any(t != t[0]):
+      raise VLMError(f"frames of one sample have different token grids {self.grid.tolist()}")
+    return self.frame_start[:, None] + np.arange(t[0])[None, :]
+
+
+def locate_tokens(input_ids: np.ndarray, grid_thw: np.ndarray, ids: SpecialIds, merge: int) -> TokenLayout:
+  """Finds the frames and the instruction in one unpadded token sequence.
+
+  input_ids: int [S]. grid_thw: int [F, 3] the processor's `image_grid_thw` rows (1, 2h, 2w) for this sample.
+  Checks the layout fully (every frame is <|vision_start|>, h * w image tokens, <|vision_end|>).
+  """
+  input_ids = np.asarray(input_ids)
+  starts = np.flatnonzero(input_ids == ids.vision_start)
+  ends = np.flatnonzero(input_ids == ids.vision_end)
+  n = len(grid_thw)
+  if len(starts) != n or len(ends) != n:
+    raise VLMError(f"{n} images but {len(starts)} <|vision_start|> and {len(ends)} <|vision_end|> tokens")
+  grid = np.zeros((n, 2), np.int32)
+  for i in range(n):
+    t, gh, gw = (int(x) for x in grid_thw[i])
+    if t != 1 or gh % merge or gw % merge:
+      raise VLMError(f"image {i}: unexpected image_grid_thw {[t, gh, gw]}")
+    grid[i] = gh // merge, gw // merge
+    s, count = starts[i] + 1, (gh // merge) * (gw // merge)
+    if ends[i] != s + count or not np.all(input_ids[s:s + count] == ids.image_pad):
+      raise VLMError(f"image {i}: expected {count} image tokens between vision start/end")
+  text_start = int(ends[-1]) + 1
+  after = np.flatnonzero(input_ids[text_start:] == ids.im_end)
+  if len(after) == 0 or after[0] == 0:
+    raise VLMError("no instruction tokens between the last image and <|im_end|>")
+  return TokenLayout(frame_start=starts + 1, grid=grid, text=(text_start, text_start + int(after[0])))
+
+
+class _StopForward(Exception):
+  """Raised by the last needed hook to skip the rest of the forward."""
+
+
+class KVCapture:
+  """Context manager: hooks `k_norm` and `v_proj` of the chosen decoder layers of a Qwen3VLModel.
+
+  After the forward, keys[l] and values[l] are [B, S, kv_heads, head_dim] tensors (compute dtype).
+  With stop_early=True the forward is cut short after the last chosen layer's V projection; the
+  context manager swallows that stop, so `with KVCapture(...) as cap: model(**inputs)` is the whole use.
+  """
+
+  def __init__(self, model: torch.nn.Module, layers: Sequence[int], stop_early: bool = False):
+    lm = model.language_model
+    n = len(lm.layers)
+    self.layers = sorted(set(int(l) for l in layers))
+    if not self.layers or self.layers[0] < 0 or self.layers[-1] >= n:
+      raise VLMError(f"layers {list(layers)}: need indices in [0, {n - 1}]")
+    self._model = model
+    self._stop_early = stop_early
+    self._attn = {l: lm.layers[l].self_attn for l in self.layers}
+    self.keys: dict[int, torch.Tensor] = {}
+    self.values: dict[int, torch.Tensor] = {}
+    self._handles = []
+
+  def _done(self):
+    last = self.layers[-1]
+    if self._stop_early and last in self.keys and last in self.values:
+      raise _StopForward()
+
+  def __enter__(self) -> "KVCapture":
+    self.keys.clear()
+    self.values.clear()
+    for l, attn in self._attn.items():
+      head_dim = attn.head_dim
+
+      def on_k(_mod, _inp, out, l=l):
+        self.keys[l] = out  # [B, S, kv_heads, head_dim]: k_norm runs on the head-split k_proj output
+        self._done()
+
+      def on_v(_mod, _inp, out, l=l, head_dim=head_dim):
+        self.values[l] = out.view(*out.shape[:-1], -1, head_dim)
+        self._done()
+
+      self._handles.append(attn.k_norm.register_forward_hook(on_k))
+      self._handles.append(attn.v_proj.register_forward_hook(on_v))
+    return self
+
+  def __exit__(self, exc_type, exc, tb) -> bool:
+    for h in self._handles:
+      h.remove()
+    self._handles.clear()
+    return exc_type is _StopForward
+
+
+@dataclasses.dataclass
+class ExtractedKV:
+  """One sample's KV: image_k/v [L, F, T_img, kv_heads, head_dim], text_k/v [L, T_text, kv_heads, head_dim].
+
+  dtype is bfloat16 (ml_dtypes) for storage, or float32 when extracted with `storage_bf16=False`.
+  image_grid: int32 [F, 2] (h, w) with T_img = h * w, row-major.
+  """
+
+  layers: tuple[int, ...]
+  image_k: np.ndarray
+  image_v: np.ndarray
+  image_grid: np.ndarray
+  text_k: np.ndarray
+  text_v: np.ndarray
+
+
+def to_numpy(x: torch.Tensor, storage_bf16: bool) -> np.ndarray:
+  """A torch tensor as numpy: bf16 (rounded to nearest even by torch) as ml_dtypes.bfloat16, or float32."""
+  x = x.detach().cpu()
+  if storage_bf16:
+    return x.to(torch.bfloat16).contiguous().view(torch.int16).numpy().view(ml_dtypes.bfloat16)
+  return x.to(torch.float32).numpy()
+
+
+@torch.inference_mode()
+def extract_kv(vlm: VLM, items: Sequence[tuple[np.ndarray, str]], layers: Sequence[int],
+               storage_bf16: bool = True) -> list[ExtractedKV]:
+  """KV for a batch of (observed frames uint8 [F, H, W, 3], instruction) pairs, in one forward."""
+  inputs = prepare_inputs(vlm, items)
+  inputs = {k: v.to(vlm.device) if hasattr(v, "to") else v for k, v in inputs.items()}
+  with KVCapture(vlm.model, layers, stop_early=True) as cap:
+    vlm.model(**inputs, use_cache=False)
+  lay = cap.layers
+  keys = torch.stack([cap.keys[l] for l in lay])  # [L, B, S, kv_heads, head_dim]
+  values = torch.stack([cap.values[l] for l in lay])
+  ids = inputs["input_ids"].cpu().numpy()
+  mask = inputs["attention_mask"].cpu().numpy().astype(bool)
+  grid_thw = inputs["image_grid_thw"].cpu().numpy()
+  merge = int(vlm.processor.image_processor.merge_size)
+  out, offset = [], 0
+  for b, (frames, _) in enumerate(items):
+    n = len(frames)
+    layout = locate_tokens(ids[b][mask[b]], grid_thw[offset:offset + n], vlm.ids, merge)
+    offset += n
+    idx = torch.as_tensor(layout.image_index(), device=keys.device)  # [F, T]
+    t0, t1 = layout.text
+    out.append(ExtractedKV(
+      layers=tuple(lay),
+      image_k=to_numpy(keys[:, b, idx], storage_bf16), image_v=to_numpy(values[:, b, idx], storage_bf16),
+      image_grid=layout.grid,
+      text_k=to_numpy(keys[:, b, t0:t1], storage_bf16), text_v=to_numpy(values[:, b, t0:t1], storage_bf16)))
+  return out
