@@ -41,6 +41,10 @@ class VLMError(ValueError):
   """A VLM folder or an input that cannot be used; the message names what and why."""
 
 
+class PolicyMismatch(VLMError):
+  """The processor produced a token grid other than the image policy's (a setup problem, not a sample's)."""
+
+
 class NoVideoQwen3VLProcessor(Qwen3VLProcessor):
   """Qwen3VLProcessor without a video processor.
 
@@ -321,6 +325,10 @@ def extract_kv(vlm: VLM, items: Sequence[tuple[np.ndarray, str]], layers: Sequen
     n = len(frames)
     layout = locate_tokens(ids[b][mask[b]], grid_thw[offset:offset + n], vlm.ids, merge)
     offset += n
+    want = vlm.policy.grid(*frames.shape[1:3])
+    if np.any(layout.grid != np.asarray(want)):
+      raise PolicyMismatch(f"the processor gave token grids {layout.grid.tolist()} for {frames.shape[1]}x"
+                           f"{frames.shape[2]} frames, the image policy {list(want)}")
     idx = torch.as_tensor(layout.image_index(), device=keys.device)  # [F, T]
     t0, t1 = layout.text
     out.append(ExtractedKV(

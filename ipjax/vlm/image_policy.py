@@ -112,6 +112,10 @@ class VLMImagePolicy:
     h, w = self.grid(height, width)
     return h * w
 
+  def describe(self) -> str:
+    """A name for the policy, recorded with the stored KV (all writers of one KV directory must agree)."""
+    return f"qwen-smart-resize:factor={self.factor},min_tokens={self.min_tokens},max_tokens={self.max_tokens}"
+
   def processor_size(self) -> dict[str, int]:
     """The `size` argument that makes a Qwen2-VL-style image processor apply exactly this policy."""
     return {"shortest_edge": self.min_pixels, "longest_edge": self.max_pixels}
