@@ -19,7 +19,7 @@ from flax import nnx
 from ipjax.model.config import GeometryConfig
 from ipjax.model.dino import DinoV2
 from ipjax.model.inputs import check_images
-from ipjax.model.layers import remat_policy, stacked_blocks
+from ipjax.model.layers import scan, remat_policy, stacked_blocks
 from ipjax.model.rope import patch_positions, rope_tables
 
 Array = jax.Array
@@ -89,5 +89,5 @@ class Aggregator(nnx.Module):
 
     if self.remat != "none":
       layer = jax.checkpoint(layer, policy=remat_policy(self.remat))
-    (_, buffer), _ = jax.lax.scan(layer, (tokens, buffer), (frame_state, global_state, jnp.asarray(slots)))
+    (_, buffer), _ = scan(layer, (tokens, buffer), (frame_state, global_state, jnp.asarray(slots)))
     return {layer_idx: buffer[k] for k, layer_idx in enumerate(kept)}

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from ipjax.model.config import GeometryConfig
-from ipjax.model.layers import Mlp, layer_norm, remat_policy, stacked_blocks
+from ipjax.model.layers import scan, Mlp, layer_norm, remat_policy, stacked_blocks
 
 Array = jax.Array
 
@@ -68,7 +68,7 @@ class CameraHead(nnx.Module):
 
     if self.remat != "none":
       body = jax.checkpoint(body, policy=remat_policy(self.remat))
-    return jax.lax.scan(body, y, state)[0]
+    return scan(body, y, state)[0]
 
   def __call__(self, last_layer: Array, frame_mask: Array | None = None) -> list[Array]:
     tok = self.token_norm(last_layer[:, :, 0].astype(jnp.float32))  # [B, S, 2C]

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from ipjax.model.config import GeometryConfig
-from ipjax.model.layers import layer_norm, remat_policy, stacked_blocks
+from ipjax.model.layers import scan, layer_norm, remat_policy, stacked_blocks
 
 Array = jax.Array
 
@@ -93,5 +93,5 @@ class DinoV2(nnx.Module):
     policy = remat_policy(self.remat)
     if self.remat != "none":
       body = jax.checkpoint(body, policy=policy)
-    tokens, _ = jax.lax.scan(body, tokens, state)
+    tokens, _ = scan(body, tokens, state)
     return self.norm(tokens)[:, 1 + self.num_registers:]

@@ -10,6 +10,9 @@ LayerScale and the residual stream stay float32, as VGGT's under autocast (the f
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
@@ -126,3 +129,22 @@ def remat_policy(name: str):
   if name not in policies:
     raise ValueError(f"unknown remat policy {name!r}; choose none, full or dots")
   return policies[name]
+
+
+_UNROLL_SCANS = contextvars.ContextVar("unroll_scans", default=False)
+
+
+@contextlib.contextmanager
+def unrolled_scans():
+  """Trace block scans fully unrolled: XLA's cost analysis counts a while-loop body only once, so
+  FLOP counting lowers the model inside this context (the compiled program keeps the loop)."""
+  token = _UNROLL_SCANS.set(True)
+  try:
+    yield
+  finally:
+    _UNROLL_SCANS.reset(token)
+
+
+def scan(body, carry, xs):
+  """`jax.lax.scan` over stacked layers (unrolled inside `unrolled_scans()`)."""
+  return jax.lax.scan(body, carry, xs, unroll=True if _UNROLL_SCANS.get() else 1)
