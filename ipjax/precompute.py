@@ -232,17 +232,28 @@ def _batches(items: list[Item], batch_size: int) -> list[list[Item]]:
   return [items[k:k + batch_size] for k in range(0, len(items), batch_size)]
 
 
-def _extract(vlm, batch: list[Item], layers, summary: Summary, report) -> list[tuple[Item, object]]:
+def _prepare(vlm, batch: list[Item]):
+  """Processor outputs for a batch (CPU work, run on the loader thread), or None if the processor fails."""
+  from ipjax.vlm import hf_kv
+  try:
+    return hf_kv.prepare_inputs(vlm, [(it.frames, it.instruction) for it in batch])
+  except Exception:  # noqa: BLE001 -- _extract redoes it sample by sample and reports the culprit
+    return None
+
+
+def _extract(vlm, batch: list[Item], layers, report, inputs=None) -> list[tuple[Item, object]]:
   """KV for a batch; a failing batch is retried sample by sample so only the bad sample is dropped."""
   from ipjax.data import kv_store
   from ipjax.vlm import hf_kv
   try:
-    outs = hf_kv.extract_kv(vlm, [(it.frames, it.instruction) for it in batch], layers)
+    if inputs is None and len(batch) > 1:
+      raise RuntimeError("the processor failed on this batch")
+    outs = hf_kv.extract_kv(vlm, [(it.frames, it.instruction) for it in batch], layers, inputs=inputs)
   except hf_kv.PolicyMismatch as e:
     raise FatalError(str(e)) from None
   except Exception as e:  # noqa: BLE001 -- a sample the processor or model rejects must not stop the job
     if len(batch) > 1:
-      return [r for it in batch for r in _extract(vlm, [it], layers, summary, report)]
+      return [r for it in batch for r in _extract(vlm, [it], layers, report)]
     report(batch[0].sample_id, f"VLM forward failed: {type(e).__name__}: {e}")
     return []
   good = []
@@ -322,13 +333,14 @@ def run(args: argparse.Namespace, log=print) -> Summary:
     bar.write(f"bad sample {sid!r}: {why} (skipped)")
 
   def load(chunk):
+    """Decodes, checks, batches and preprocesses one window of samples (on the loader thread)."""
     items = []
     for split, src, i in chunk:
       try:
         items.append(load_item(src, split, i, vlm))
       except SampleError as e:
         report(e.sample_id, str(e))
-    return items
+    return [(batch, _prepare(vlm, batch)) for batch in _batches(items, args.batch_size)]
 
   window = max(args.batch_size * 4, 1)
   chunks = [todo[k:k + window] for k in range(0, len(todo), window)]
@@ -338,11 +350,11 @@ def run(args: argparse.Namespace, log=print) -> Summary:
     with _Stop() as stop, concurrent.futures.ThreadPoolExecutor(1) as pool:
       future = pool.submit(load, chunks[0]) if chunks else None
       for k in range(len(chunks)):
-        items = future.result()
+        batches = future.result()
         future = pool.submit(load, chunks[k + 1]) if k + 1 < len(chunks) else None
-        bar.update(len(chunks[k]) - len(items))  # the bad ones
-        for batch in _batches(items, args.batch_size):
-          for it, kv in _extract(vlm, batch, layers, summary, report):
+        bar.update(len(chunks[k]) - sum(len(b) for b, _ in batches))  # the bad ones
+        for batch, inputs in batches:
+          for it, kv in _extract(vlm, batch, layers, report, inputs):
             sink.write(it.sample_id, kv)
             written_before += 1
           bar.update(len(batch))

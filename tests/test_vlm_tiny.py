@@ -192,8 +192,14 @@ def test_positions_with_a_train_time_crop_and_batched_traced_grids():
 
 
 def test_patch_and_text_positions():
-  pp = np.asarray(image_policy.patch_positions((3, 4)))
+  from ipjax.model import rope
+  pp = np.asarray(image_policy.geo_patch_positions((3, 4)))
   assert pp.shape == (12, 2) and pp[5].tolist() == [1.0, 1.0] and pp[11].tolist() == [2.0, 3.0]
+  # offset=1 is the geometric model's own patch convention (special tokens at 0).
+  np.testing.assert_array_equal(image_policy.geo_patch_positions((3, 4), offset=1.0), rope.patch_positions(3, 4, 0))
+  a, _ = image_policy.vlm_token_positions(np.array([2, 3]), (3, 4), 6)
+  b, _ = image_policy.vlm_token_positions(np.array([2, 3]), (3, 4), 6, offset=1.0)
+  np.testing.assert_allclose(np.asarray(b) - np.asarray(a), 1.0)
   # A VLM token whose footprint is exactly a 2 x 2 block of patches sits at the block's centre.
   pos, _ = image_policy.vlm_token_positions(np.array([2, 2]), (4, 4), 4)
   np.testing.assert_allclose(np.asarray(pos), [[0.5, 0.5], [0.5, 2.5], [2.5, 0.5], [2.5, 2.5]])

@@ -307,9 +307,13 @@ def to_numpy(x: torch.Tensor, storage_bf16: bool) -> np.ndarray:
 
 @torch.inference_mode()
 def extract_kv(vlm: VLM, items: Sequence[tuple[np.ndarray, str]], layers: Sequence[int],
-               storage_bf16: bool = True) -> list[ExtractedKV]:
-  """KV for a batch of (observed frames uint8 [F, H, W, 3], instruction) pairs, in one forward."""
-  inputs = prepare_inputs(vlm, items)
+               storage_bf16: bool = True, inputs=None) -> list[ExtractedKV]:
+  """KV for a batch of (observed frames uint8 [F, H, W, 3], instruction) pairs, in one forward.
+
+  inputs: `prepare_inputs(vlm, items)` when already made (e.g. on a loader thread while the model runs).
+  """
+  if inputs is None:
+    inputs = prepare_inputs(vlm, items)
   inputs = {k: v.to(vlm.device) if hasattr(v, "to") else v for k, v in inputs.items()}
   with KVCapture(vlm.model, layers, stop_early=True) as cap:
     vlm.model(**inputs, use_cache=False)

@@ -32,12 +32,13 @@ centre (y, x) = ((r + 0.5) / h, (c + 0.5) / w) is mapped through the geometric v
 Without a crop (landscape frames) that is row = (r + 0.5) * Hp / h - 0.5, col = (c + 0.5) * Wp / w - 0.5;
 e.g. a 392 x 518 frame (Hp, Wp = 28, 37; h, w = 12, 16): row = 2.333 r + 0.667, col = 2.3125 c + 0.656.
 Rotary attention only sees position differences, so a model that shifts patch positions by a constant
-(VGGT adds 1 to leave 0 for special tokens) must shift these by the same constant. Instruction tokens
+must shift these by the same constant: VGGT (and `ipjax.model.rope.patch_positions`) puts patch (i, j)
+at (i + 1, j + 1), leaving (0, 0) to special tokens; `offset=1.0` gives that convention here. Instruction tokens
 get 1D positions 0, 1, ..., T - 1 (`text_positions`). Train-time crops of the geometric image change
 the crop box, not the stored KV: pass the crop actually applied.
 
 What is what: the policy and the geometric view are pure Python on ints (host-side, static);
-`patch_positions`, `vlm_token_positions` and `text_positions` are jnp functions, jittable, with the
+`geo_patch_positions`, `vlm_token_positions` and `text_positions` are jnp functions, jittable, with the
 geometric grid and `t_max` static and the VLM grids / lengths allowed to be traced arrays (they come
 from the stored KV with the batch).
 """
@@ -147,19 +148,20 @@ def geometric_view(height: int, width: int, target_width: int = GEO_WIDTH, patch
   return GeoView((target_width, target_width), (target_width // patch, target_width // patch), crop)
 
 
-def patch_positions(geo_grid: tuple[int, int]) -> jnp.ndarray:
-  """float32 [Hp * Wp, 2] (row, col) of the geometric patches in row-major order: patch (i, j) at (i, j)."""
+def geo_patch_positions(geo_grid: tuple[int, int], offset: float = 0.0) -> jnp.ndarray:
+  """float32 [Hp * Wp, 2] (row, col) of the geometric patches, row-major: patch (i, j) at (i, j) + offset."""
   hp, wp = geo_grid
   k = jnp.arange(hp * wp)
-  return jnp.stack([k // wp, k % wp], axis=-1).astype(jnp.float32)
+  return jnp.stack([k // wp, k % wp], axis=-1).astype(jnp.float32) + offset
 
 
-def vlm_token_positions(vlm_grid, geo_grid: tuple[int, int], t_max: int,
-                        crop: Box = FULL_FRAME) -> tuple[jnp.ndarray, jnp.ndarray]:
+def vlm_token_positions(vlm_grid, geo_grid: tuple[int, int], t_max: int, crop: Box = FULL_FRAME,
+                        offset: float = 0.0) -> tuple[jnp.ndarray, jnp.ndarray]:
   """Positions of a frame's VLM image tokens in the shared (geometric patch) frame.
 
   vlm_grid: int [..., 2] (h, w) token grid per frame (may be traced; 0 x 0 for padded frames).
   geo_grid: static (Hp, Wp). t_max: static token capacity (>= h * w). crop: static (y0, x0, y1, x1).
+  offset: added to both coordinates (use the same offset as for the patches, `geo_patch_positions`).
   Returns (pos float32 [..., t_max, 2] as (row, col), valid bool [..., t_max]); invalid slots are 0.
   """
   grid = jnp.asarray(vlm_grid, dtype=jnp.int32)
@@ -177,7 +179,7 @@ def vlm_token_positions(vlm_grid, geo_grid: tuple[int, int], t_max: int,
   row = (y - y0) * (hp / (y1 - y0)) - 0.5
   col = (x - x0) * (wp / (x1 - x0)) - 0.5
   valid = k < h * w
-  pos = jnp.stack([row, col], axis=-1)
+  pos = jnp.stack([row, col], axis=-1) + offset
   return jnp.where(valid[..., None], pos, 0.0), valid
 
 

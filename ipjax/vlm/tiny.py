@@ -146,6 +146,8 @@ def main(argv=None) -> int:
   ap.add_argument("out", help="folder to write (created if missing)")
   ap.add_argument("--seed", type=int, default=0)
   args = ap.parse_args(argv)
+  from transformers.utils import logging as hf_logging
+  hf_logging.disable_progress_bar()
   try:
     write_tiny(args.out, seed=args.seed)
   except OSError as e:
