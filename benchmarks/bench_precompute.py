@@ -50,7 +50,8 @@ def make_samples(n: int, frames: int, h: int, w: int, seed: int = 0) -> list[Sam
     c2w = np.tile(np.eye(4), (f, 1, 1))
     c2w[:, 0, 3] = np.arange(f) * 0.3
     k = np.array([[400.0, 0, w / 2], [0, 400.0, h / 2], [0, 0, 1]])
-    out.append(Sample(sample_id=f"b{i:04d}", scene_id="bench", images=rng.integers(0, 256, (f, h, w, 3), np.uint8),
+    images = rng.integers(0, 256, (f, h, w, 3), np.uint8)
+    out.append(Sample(sample_id=f"b{i:04d}", scene_id="bench", images=images,
                       cam_to_world=c2w, intrinsics=np.tile(k, (f, 1, 1)),
                       instruction={"text": f"{INSTRUCTION} ({i})", "point": [100.0 + i, 200.0]}))
   return out
@@ -79,11 +80,12 @@ def bench_tiny(args, tmp: str) -> dict:
   for bs in [int(b) for b in args.batch_sizes.split(",")]:
     out = os.path.join(tmp, f"kv-bs{bs}")
     ns = precompute.build_parser().parse_args(
-      ["--vlm", vlm_dir, "--data", data, "--out", out, "--batch-size", str(bs), "--threads", str(args.threads),
-       "--quiet", "--dtype", "fp32"])
+      ["--vlm", vlm_dir, "--data", data, "--out", out, "--batch-size", str(bs),
+       "--threads", str(args.threads), "--quiet", "--dtype", "fp32"])
     s = precompute.run(ns, log=lambda *_: None)
-    rows.append({"batch_size": bs, "samples": s.written, "seconds": s.seconds, "samples_per_s": s.samples_per_s,
-                 "mb_per_sample": s.mb_per_sample, "disk_mb": s.disk_bytes / 1e6})
+    rows.append({"batch_size": bs, "samples": s.written, "seconds": s.seconds,
+                 "samples_per_s": s.samples_per_s, "mb_per_sample": s.mb_per_sample,
+                 "disk_mb": s.disk_bytes / 1e6})
   # The bare forward, one sample at a time (median of 5 after a warm-up).
   vlm = hf_kv.load_vlm(vlm_dir, dtype="fp32")
   item = (make_samples(1, args.frames, 392, 518)[0].observed_images(), json.dumps({"text": INSTRUCTION}))
@@ -160,13 +162,13 @@ def main(argv=None) -> int:
             "layers": list(LAYERS)}
   with tempfile.TemporaryDirectory() as tmp:
     result["tiny"] = bench_tiny(args, tmp)
-  print(f"\ntiny Qwen3-VL ({result['tiny']['params'] / 1e6:.2f} M params, fp32), {args.frames} frames of 392x518 "
-        f"per sample, {args.threads} thread(s)")
+  print(f"\ntiny Qwen3-VL ({result['tiny']['params'] / 1e6:.2f} M params, fp32), {args.frames} frames of "
+        f"392x518 per sample, {args.threads} thread(s)")
   print(f"{'batch':>5} {'samples':>7} {'samples/s':>10} {'vs bs=1':>8} {'MB/sample':>10}")
   base = result["tiny"]["job"][0]["samples_per_s"]
   for r in result["tiny"]["job"]:
-    print(f"{r['batch_size']:>5} {r['samples']:>7} {r['samples_per_s']:>10.2f} {r['samples_per_s'] / base:>8.2f} "
-          f"{r['mb_per_sample']:>10.3f}")
+    print(f"{r['batch_size']:>5} {r['samples']:>7} {r['samples_per_s']:>10.2f} "
+          f"{r['samples_per_s'] / base:>8.2f} {r['mb_per_sample']:>10.3f}")
   print(f"bare forward, one sample: {result['tiny']['forward_s'] * 1e3:.0f} ms")
   if args.real_4b:
     result["qwen3vl_4b"] = r4 = bench_4b(args)
@@ -174,12 +176,14 @@ def main(argv=None) -> int:
       print(f"\nQwen3-VL-4B: skipped ({r4['skipped']})")
     else:
       print(f"\nQwen3-VL-4B architecture, random bf16 weights ({r4['params'] / 1e9:.2f} B params), CPU, "
-            f"{args.threads} thread(s), started {r4['started']} with {r4['mem_available_gib_before']} GiB free")
-      print(f"  sequence {r4['seq_len']} tokens; init {r4['init_s']:.0f} s; first forward {r4['first_forward_s']:.1f} s; "
-            f"forward (median of {args.repeats}) {r4['forward_s']:.1f} s, of which vision ~{r4['vision_s']:.1f} s; "
-            f"peak RSS {r4['peak_rss_gib']:.1f} GiB")
+            f"{args.threads} thread(s), started {r4['started']} with {r4['mem_available_gib_before']} GiB "
+            "free")
+      print(f"  sequence {r4['seq_len']} tokens; init {r4['init_s']:.0f} s; first forward "
+            f"{r4['first_forward_s']:.1f} s; forward (median of {args.repeats}) {r4['forward_s']:.1f} s, "
+            f"of which vision ~{r4['vision_s']:.1f} s; peak RSS {r4['peak_rss_gib']:.1f} GiB")
       kv = precompute.storage_per_sample(args.frames, 192, 40)
-      print(f"  storage for this sample at the default policy (+40 instruction tokens): {kv / 2 ** 20:.2f} MiB")
+      print(f"  storage for this sample at the default policy (+40 instruction tokens): "
+            f"{kv / 2 ** 20:.2f} MiB")
   os.makedirs(os.path.dirname(args.out), exist_ok=True)
   with open(args.out, "w") as f:
     json.dump(result, f, indent=1)

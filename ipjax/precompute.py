@@ -89,7 +89,8 @@ def parse_layers(text: str) -> tuple[int, ...]:
 
 def worker_slot(host_index: int, host_count: int, worker_index: int, worker_count: int) -> tuple[int, int]:
   """(global worker id, total workers) after checking the indices."""
-  if host_count < 1 or worker_count < 1 or not 0 <= host_index < host_count or not 0 <= worker_index < worker_count:
+  if (host_count < 1 or worker_count < 1 or not 0 <= host_index < host_count
+      or not 0 <= worker_index < worker_count):
     raise FatalError(f"need 0 <= --host-index ({host_index}) < --host-count ({host_count}) and "
                      f"0 <= --worker-index ({worker_index}) < --worker-count ({worker_count})")
   return host_index * worker_count + worker_index, host_count * worker_count
@@ -154,7 +155,8 @@ class ShardSink:
   earlier (possibly interrupted) run left behind is overwritten.
   """
 
-  def __init__(self, out: str, prefix: str, shard_size: int, image_policy: str, extra: dict, summary: Summary):
+  def __init__(self, out: str, prefix: str, shard_size: int, image_policy: str, extra: dict,
+               summary: Summary):
     from ipjax.data import kv_store
     self._kv_store = kv_store
     self.out, self.prefix, self.shard_size = out, prefix, shard_size
@@ -299,12 +301,14 @@ def run(args: argparse.Namespace, log=print) -> Summary:
   except OSError as e:
     raise FatalError(f"--vlm {args.vlm}: cannot load the model: {e}") from None
   if layers[-1] >= vlm.num_layers:
-    raise FatalError(f"--layers {args.layers}: the VLM has {vlm.num_layers} decoder layers (0..{vlm.num_layers - 1})")
+    raise FatalError(f"--layers {args.layers}: the VLM has {vlm.num_layers} decoder layers "
+                     f"(0..{vlm.num_layers - 1})")
 
   extra = {"prompt": PROMPT_VERSION, "compute_dtype": args.dtype,
            "vlm_config": _config_digest(args.vlm), "vlm_num_layers": vlm.num_layers}
-  _check_existing_manifest(args.out, {"layers": list(layers), "kv_heads": vlm.kv_heads, "head_dim": vlm.head_dim,
-                                      "image_policy": vlm.policy.describe(), **extra})
+  want = {"layers": list(layers), "kv_heads": vlm.kv_heads, "head_dim": vlm.head_dim,
+          "image_policy": vlm.policy.describe(), **extra}
+  _check_existing_manifest(args.out, want)
   done = kv_store.KVStore(args.out).has if os.path.isdir(args.out) else (lambda _sid: False)
   summary = Summary()
   todo: list[tuple[str, object, int]] = []
@@ -320,7 +324,8 @@ def run(args: argparse.Namespace, log=print) -> Summary:
   if args.limit is not None:
     todo = todo[:args.limit]
 
-  sink = ShardSink(args.out, f"kv-{gid:05d}-of-{total:05d}", args.shard_size, vlm.policy.describe(), extra, summary)
+  sink = ShardSink(args.out, f"kv-{gid:05d}-of-{total:05d}", args.shard_size, vlm.policy.describe(), extra,
+                   summary)
   log(f"precompute: worker {gid} of {total} on {device} ({args.dtype}), layers {list(layers)}, image policy "
       f"{vlm.policy.describe()}: {summary.assigned} samples assigned, {summary.skipped_done} already done, "
       f"{len(todo)} to do")
@@ -401,11 +406,13 @@ def _config_digest(vlm_path: str) -> str:
 
 def _write_report(args, gid, total, layers, vlm, summary: Summary) -> None:
   os.makedirs(os.path.join(args.out, "reports"), exist_ok=True)
-  path = os.path.join(args.out, "reports", f"kv-{gid:05d}-of-{total:05d}-{time.strftime('%Y%m%d-%H%M%S')}.json")
+  stamp = time.strftime("%Y%m%d-%H%M%S")
+  path = os.path.join(args.out, "reports", f"kv-{gid:05d}-of-{total:05d}-{stamp}.json")
   rep = {"worker": gid, "workers": total, "layers": list(layers), "image_policy": vlm.policy.describe(),
          "vlm": os.path.abspath(args.vlm), "device": str(vlm.device), "dtype": args.dtype,
          "assigned": summary.assigned, "skipped_done": summary.skipped_done, "written": summary.written,
-         "bad": summary.bad, "seconds": round(summary.seconds, 3), "samples_per_s": round(summary.samples_per_s, 4),
+         "bad": summary.bad, "seconds": round(summary.seconds, 3),
+         "samples_per_s": round(summary.samples_per_s, 4),
          "bytes_per_sample": summary.bytes_written / summary.written if summary.written else 0,
          "disk_bytes": summary.disk_bytes, "shards": summary.shards, "interrupted": summary.interrupted}
   with open(path, "w") as f:
@@ -415,15 +422,18 @@ def _write_report(args, gid, total, layers, vlm, summary: Summary) -> None:
 def build_parser() -> argparse.ArgumentParser:
   ap = argparse.ArgumentParser(prog="python -m ipjax.precompute", description=__doc__.split("\n")[0],
                                formatter_class=argparse.RawDescriptionHelpFormatter)
-  ap.add_argument("--vlm", required=True, help="local Qwen3-VL folder (Hugging Face layout; nothing is downloaded)")
+  ap.add_argument("--vlm", required=True,
+                  help="local Qwen3-VL folder (Hugging Face layout; nothing is downloaded)")
   ap.add_argument("--data", required=True, help="data directory (ipjax.data.records layout)")
   ap.add_argument("--out", required=True, help="KV directory to write (shared by all workers)")
-  ap.add_argument("--layers", default=",".join(map(str, DEFAULT_LAYERS)), help="zero-based VLM decoder layers")
+  ap.add_argument("--layers", default=",".join(map(str, DEFAULT_LAYERS)),
+                  help="zero-based VLM decoder layers")
   ap.add_argument("--split", default=None, help="comma-separated splits (default: every split in the data)")
   ap.add_argument("--device", default="cpu", help="cpu, cuda (GPU worker_index %% #GPUs) or cuda:N")
   ap.add_argument("--dtype", default="bf16", choices=["bf16", "fp32"], help="compute dtype (storage is bf16)")
   ap.add_argument("--batch-size", type=int, default=1, help="samples per forward (padded on the right)")
-  ap.add_argument("--shard-size", type=int, default=256, help="samples per shard (a shard is the resume unit)")
+  ap.add_argument("--shard-size", type=int, default=256,
+                  help="samples per shard (a shard is the resume unit)")
   ap.add_argument("--host-index", type=int, default=0)
   ap.add_argument("--host-count", type=int, default=1)
   ap.add_argument("--worker-index", type=int, default=0, help="worker on this host")
@@ -455,7 +465,8 @@ def main(argv: Sequence[str] | None = None) -> int:
   for sid, why in sorted(summary.bad.items()):
     print(f"  bad {sid}: {why}")
   if summary.interrupted:
-    print("precompute: interrupted; finished shards are kept, rerun the same command to resume", file=sys.stderr)
+    print("precompute: interrupted; finished shards are kept, rerun the same command to resume",
+          file=sys.stderr)
     return EXIT_INTERRUPTED
   if summary.bad and args.fail_on_bad:
     return 1

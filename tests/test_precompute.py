@@ -49,7 +49,8 @@ def rms(x, w, eps):
 
 
 def mrope_positions(layout, seq_len):
-  """(t, h, w) positions per the spec: text runs on; an image at p has (p, p + row, p + col), then p + max(h, w)."""
+  """(t, h, w) positions per the spec: text runs on; an image at p has (p, p + row, p + col), then the next
+  token is at p + max(h, w)."""
   pos = np.zeros((3, seq_len), np.int64)
   starts = {int(s): tuple(g) for s, g in zip(layout.frame_start, layout.grid)}
   i = p = 0
@@ -119,7 +120,8 @@ def test_captured_kv_equals_recomputation_from_layer_weights(vlm):
     layer = vlm.model.language_model.layers[l]
     a = layer.self_attn
     h = rms(seen[l][0].numpy(), layer.input_layernorm.weight.numpy(), cfg.rms_norm_eps)
-    k = (h @ a.k_proj.weight.numpy().T.astype(np.float64)).reshape(len(h), cfg.num_key_value_heads, cfg.head_dim)
+    k = h @ a.k_proj.weight.numpy().T.astype(np.float64)
+    k = k.reshape(len(h), cfg.num_key_value_heads, cfg.head_dim)
     k = rms(k, a.k_norm.weight.numpy(), cfg.rms_norm_eps)
     v = (h @ a.v_proj.weight.numpy().T.astype(np.float64)).reshape(k.shape)
     assert cap.keys[l].shape == (1, len(h), 2, 32) and cap.values[l].shape == (1, len(h), 2, 32)
@@ -139,8 +141,8 @@ def test_cache_holds_mrope_of_our_pre_rotary_keys(vlm):
   pos = mrope_positions(layout, seq)
   rope = vlm.text_config.rope_parameters
   # Our independent positions are the model's own M-RoPE positions.
-  model_pos, _ = vlm.model.get_rope_index(inputs["input_ids"], inputs["mm_token_type_ids"], inputs["image_grid_thw"],
-                                          attention_mask=inputs["attention_mask"])
+  model_pos, _ = vlm.model.get_rope_index(inputs["input_ids"], inputs["mm_token_type_ids"],
+                                          inputs["image_grid_thw"], attention_mask=inputs["attention_mask"])
   np.testing.assert_array_equal(model_pos[:, 0].numpy(), pos)
   for l in LAYERS:
     cached_k = out.cache.layers[l].keys[0].transpose(0, 1).numpy()  # [heads, S, D] -> [S, heads, D]
@@ -148,7 +150,8 @@ def test_cache_holds_mrope_of_our_pre_rotary_keys(vlm):
     want = apply_mrope(ours, pos, rope["rope_theta"], rope["mrope_section"])
     np.testing.assert_allclose(cached_k, want, rtol=1e-5, atol=1e-5, err_msg=f"layer {l}")
     assert np.abs(cached_k - ours).max() > 0.1  # the cache is rotated, ours is not
-    np.testing.assert_array_equal(out.cache.layers[l].values[0].transpose(0, 1).numpy(), cap.values[l][0].numpy())
+    cached_v = out.cache.layers[l].values[0].transpose(0, 1).numpy()
+    np.testing.assert_array_equal(cached_v, cap.values[l][0].numpy())
 
 
 @torch.inference_mode()
@@ -187,12 +190,14 @@ def test_image_kv_does_not_depend_on_the_instruction(vlm):
   # ...but it does depend on the other frames (context and positions), so KV belongs to one frame set.
   c = hf_kv.extract_kv(vlm, [(np.stack([frames(9, 1)[0], fr[1]]), INS_A)], LAYERS, storage_bf16=False)[0]
   assert np.abs(c.image_k[:, 1] - a.image_k[:, 1]).max() > 1e-3
-  np.testing.assert_allclose(a.image_k[:, 0], hf_kv.extract_kv(vlm, [(fr[:1], INS_B)], LAYERS, storage_bf16=False)[0]
-                             .image_k[:, 0], rtol=0, atol=1e-6)
+  first_only = hf_kv.extract_kv(vlm, [(fr[:1], INS_B)], LAYERS, storage_bf16=False)[0]
+  np.testing.assert_allclose(a.image_k[:, 0], first_only.image_k[:, 0], rtol=0, atol=1e-6)
 
 
 def test_batched_forward_equals_one_at_a_time(vlm):
   items = [(frames(4, 1), INS_B), (frames(5, 3), INS_A), (frames(6, 2, 160, 96), INS_B)]
+  mask = hf_kv.prepare_inputs(vlm, items)["attention_mask"]
+  assert mask[0, 0] == 1 and mask[0, -1] == 0  # padded on the right
   batched = hf_kv.extract_kv(vlm, items, LAYERS, storage_bf16=False)
   for item, got in zip(items, batched):
     alone = hf_kv.extract_kv(vlm, [item], LAYERS, storage_bf16=False)[0]
@@ -256,7 +261,8 @@ def make_sample(sid, n_frames, text, seed, h=96, w=128, point=None):
 
 
 def write_data(path, samples, split="train", raw=()):
-  """Writes samples with the data layer's ShardWriter; `raw` adds (sample_id, record bytes) as written by another tool."""
+  """Writes samples with the data layer's ShardWriter; `raw` adds (sample_id, record bytes) pairs as another
+  tool would write them (to inject corrupt records)."""
   with records.ShardWriter(str(path), split, "shard-0") as w:
     for s in samples:
       w.write(s)
@@ -270,7 +276,8 @@ def write_data(path, samples, split="train", raw=()):
     records.write_json_atomic(os.path.join(d, name + ".json"), {
       "format": records.FORMAT, "format_version": records.FORMAT_VERSION, "split": split,
       "file": name + ".array_record", "num_samples": len(raw), "sample_ids": [sid for sid, _ in raw],
-      "scene_ids": ["scene-x"] * len(raw), "num_frames": [3] * len(raw), "frame_sizes": [[96, 128]] * len(raw)})
+      "scene_ids": ["scene-x"] * len(raw), "num_frames": [3] * len(raw),
+      "frame_sizes": [[96, 128]] * len(raw)})
   records.write_manifest(str(path), "test_precompute", "1")
   return str(path)
 

@@ -50,7 +50,8 @@ def test_tokenizer_is_byte_level_with_qwen_special_tokens(tiny_dir):
   assert {t: tok.convert_tokens_to_ids(t) for t in tiny.SPECIAL_TOKENS} == want
   # Special tokens are atomic, and text after one tokenises afresh.
   ids = tok("<|vision_start|><|image_pad|><|vision_end|>ab<|im_end|>").input_ids
-  assert ids == [want["<|vision_start|>"], want["<|image_pad|>"], want["<|vision_end|>"], 97, 98, want["<|im_end|>"]]
+  assert ids == [want["<|vision_start|>"], want["<|image_pad|>"], want["<|vision_end|>"], 97, 98,
+                 want["<|im_end|>"]]
   assert tok.eos_token == "<|im_end|>" and tok.pad_token == "<|endoftext|>"
 
 
@@ -100,7 +101,8 @@ SIZES = [(392, 518), (518, 518), (968, 1296), (350, 518), (480, 640), (720, 1280
 def test_policy_grid_is_qwen_smart_resize(policy):
   from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import smart_resize
   for h, w in SIZES:
-    hh, ww = smart_resize(h, w, factor=policy.factor, min_pixels=policy.min_pixels, max_pixels=policy.max_pixels)
+    hh, ww = smart_resize(h, w, factor=policy.factor, min_pixels=policy.min_pixels,
+                          max_pixels=policy.max_pixels)
     assert policy.grid(h, w) == (hh // policy.factor, ww // policy.factor), (h, w)
     assert policy.resized_size(h, w) == (hh, ww)
 
@@ -136,7 +138,7 @@ def test_processor_applies_the_policy(tiny_dir):
 def test_geometric_view_is_vggt_crop_mode():
   assert image_policy.geometric_view(968, 1296) == GeoView((392, 518), (28, 37), (0.0, 0.0, 1.0, 1.0))
   assert image_policy.geometric_view(480, 640).grid == (28, 37)
-  assert image_policy.geometric_view(500, 741).size == (350, 518)  # the motorcycle pair (specs/data_and_eval.md)
+  assert image_policy.geometric_view(500, 741).size == (350, 518)  # the motorcycle pair (data_and_eval spec)
   portrait = image_policy.geometric_view(1024, 768)  # resized to 686 x 518 (H x W), centre-cropped to 518
   assert portrait.size == (518, 518) and portrait.grid == (37, 37)
   np.testing.assert_allclose(portrait.crop, (84 / 686, 0.0, (84 + 518) / 686, 1.0))
@@ -196,7 +198,8 @@ def test_patch_and_text_positions():
   pp = np.asarray(image_policy.geo_patch_positions((3, 4)))
   assert pp.shape == (12, 2) and pp[5].tolist() == [1.0, 1.0] and pp[11].tolist() == [2.0, 3.0]
   # offset=1 is the geometric model's own patch convention (special tokens at 0).
-  np.testing.assert_array_equal(image_policy.geo_patch_positions((3, 4), offset=1.0), rope.patch_positions(3, 4, 0))
+  np.testing.assert_array_equal(image_policy.geo_patch_positions((3, 4), offset=1.0),
+                                rope.patch_positions(3, 4, 0))
   a, _ = image_policy.vlm_token_positions(np.array([2, 3]), (3, 4), 6)
   b, _ = image_policy.vlm_token_positions(np.array([2, 3]), (3, 4), 6, offset=1.0)
   np.testing.assert_allclose(np.asarray(b) - np.asarray(a), 1.0)

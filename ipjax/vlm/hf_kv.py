@@ -124,7 +124,8 @@ def special_ids(processor) -> SpecialIds:
 def policy_for(processor, max_tokens: int = 256, min_tokens: int = 64) -> VLMImagePolicy:
   """The image policy with the processor's own pixels-per-token (patch_size x merge_size)."""
   ip = processor.image_processor
-  return VLMImagePolicy(max_tokens=max_tokens, min_tokens=min_tokens, factor=int(ip.patch_size * ip.merge_size))
+  factor = int(ip.patch_size * ip.merge_size)
+  return VLMImagePolicy(max_tokens=max_tokens, min_tokens=min_tokens, factor=factor)
 
 
 def load_vlm(path: str, device: str = "cpu", dtype: str = "bf16", max_tokens: int = 256,
@@ -146,7 +147,8 @@ def load_vlm(path: str, device: str = "cpu", dtype: str = "bf16", max_tokens: in
   if (cfg.image_token_id, cfg.vision_start_token_id, cfg.vision_end_token_id) != \
       (ids.image_pad, ids.vision_start, ids.vision_end):
     raise VLMError(f"--vlm {path}: config token ids (image {cfg.image_token_id}, vision_start "
-                   f"{cfg.vision_start_token_id}, vision_end {cfg.vision_end_token_id}) disagree with the tokenizer")
+                   f"{cfg.vision_start_token_id}, vision_end {cfg.vision_end_token_id}) disagree with the "
+                   "tokenizer")
   return VLM(model=model, processor=processor, policy=policy_for(processor, max_tokens, min_tokens), ids=ids,
              device=torch.device(device), dtype=DTYPES[dtype])
 
@@ -161,8 +163,9 @@ def check_instruction(processor, instruction: str) -> str | None:
   """Why an instruction string cannot go into the prompt, or None if it can."""
   if not isinstance(instruction, str) or not instruction.strip():
     return "empty instruction"
-  for tok in processor.tokenizer.all_special_tokens + [processor.image_token, processor.vision_start_token,
-                                                      processor.vision_end_token, "<|im_start|>", "<|im_end|>"]:
+  specials = [processor.image_token, processor.vision_start_token, processor.vision_end_token, "<|im_start|>",
+              "<|im_end|>", *processor.tokenizer.all_special_tokens]
+  for tok in specials:
     if tok and tok in instruction:
       return f"instruction contains the special token {tok}"
   return None

@@ -33,9 +33,9 @@ Without a crop (landscape frames) that is row = (r + 0.5) * Hp / h - 0.5, col = 
 e.g. a 392 x 518 frame (Hp, Wp = 28, 37; h, w = 12, 16): row = 2.333 r + 0.667, col = 2.3125 c + 0.656.
 Rotary attention only sees position differences, so a model that shifts patch positions by a constant
 must shift these by the same constant: VGGT (and `ipjax.model.rope.patch_positions`) puts patch (i, j)
-at (i + 1, j + 1), leaving (0, 0) to special tokens; `offset=1.0` gives that convention here. Instruction tokens
-get 1D positions 0, 1, ..., T - 1 (`text_positions`). Train-time crops of the geometric image change
-the crop box, not the stored KV: pass the crop actually applied.
+at (i + 1, j + 1), leaving (0, 0) to special tokens; `offset=1.0` gives that convention here.
+Instruction tokens get 1D positions 0, 1, ..., T - 1 (`text_positions`). Train-time crops of the
+geometric image change the crop box, not the stored KV: pass the crop actually applied.
 
 What is what: the policy and the geometric view are pure Python on ints (host-side, static);
 `geo_patch_positions`, `vlm_token_positions` and `text_positions` are jnp functions, jittable, with the
@@ -184,7 +184,7 @@ def vlm_token_positions(vlm_grid, geo_grid: tuple[int, int], t_max: int, crop: B
 
 
 def text_positions(length, t_max: int) -> tuple[jnp.ndarray, jnp.ndarray]:
-  """1D positions of instruction tokens: float32 [..., t_max] = 0, 1, ..., and valid [..., t_max] = k < length.
+  """1D positions of instruction tokens: float32 [..., t_max] = 0, 1, ...; valid [..., t_max] = k < length.
 
   length: int [...] (may be traced). t_max: static capacity.
   """

@@ -103,8 +103,9 @@ def qwen3vl_4b_config() -> Qwen3VLConfig:
     patch_size=16, temporal_patch_size=2, spatial_merge_size=2, in_channels=3, out_hidden_size=2560,
     num_position_embeddings=2304, deepstack_visual_indexes=[5, 11, 17],
   )
-  return Qwen3VLConfig(text_config=text, vision_config=vision, tie_word_embeddings=True, image_token_id=151655,
-                       video_token_id=151656, vision_start_token_id=151652, vision_end_token_id=151653)
+  return Qwen3VLConfig(text_config=text, vision_config=vision, tie_word_embeddings=True,
+                       image_token_id=151655, video_token_id=151656, vision_start_token_id=151652,
+                       vision_end_token_id=151653)
 
 
 def random_model(config: Qwen3VLConfig, seed: int = 0, dtype: torch.dtype = torch.float32
