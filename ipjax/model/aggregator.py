@@ -11,6 +11,8 @@ with depth; the kept outputs are written into a small buffer carried through the
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -45,29 +47,33 @@ class Aggregator(nnx.Module):
     self.frame_blocks = stacked_blocks(cfg.depth, rngs, **block)
     self.global_blocks = stacked_blocks(cfg.depth, rngs, **block)
 
-  def embed(self, images: Array) -> Array:
-    """Per-frame tokens `[B, S, P, C]` before the alternating blocks."""
+  def patch_tokens(self, images: Array) -> Array:
+    """DINOv2 patch tokens `[B, S, h*w, C]` of images `[B, S, H, W, 3]` in [0, 1]."""
     cfg = self.cfg
     check_images(images, cfg.patch_size)
     b, s, hh, ww, _ = images.shape
     x = (images.astype(jnp.float32) - IMAGENET_MEAN) / IMAGENET_STD
-    patches = self.patch_embed(x.reshape(b * s, hh, ww, 3)).reshape(b, s, -1, cfg.embed_dim)
-    first = jnp.concatenate([self.camera_token[:, 0:1], self.register_token[:, 0:1]], axis=2)  # [1,1,5,C]
+    return self.patch_embed(x.reshape(b * s, hh, ww, 3)).reshape(b, s, -1, cfg.embed_dim)
+
+  def special_tokens(self, b: int, s: int) -> Array:
+    """Camera and register tokens `[B, S, 1 + R, C]`: slot 0 for frame 0, slot 1 for the others."""
+    first = jnp.concatenate([self.camera_token[:, 0:1], self.register_token[:, 0:1]], axis=2)  # [1,1,1+R,C]
     rest = jnp.concatenate([self.camera_token[:, 1:2], self.register_token[:, 1:2]], axis=2)
     special = jnp.concatenate([first, jnp.broadcast_to(rest, (1, s - 1) + rest.shape[2:])], axis=1)
-    special = jnp.broadcast_to(special, (b,) + special.shape[1:])
-    return jnp.concatenate([special, patches], axis=2)
+    return jnp.broadcast_to(special, (b,) + special.shape[1:])
 
-  def __call__(self, images: Array, frame_mask: Array | None = None) -> dict[int, Array]:
-    """`frame_mask [B, S]` (True = real frame) keeps padded frames out of global attention."""
+  def run_blocks(self, tokens: Array, positions, frame_mask: Array | None = None,
+                 between: Callable[[Array, Array], Array] | None = None) -> dict[int, Array]:
+    """The alternating blocks over `tokens [B, S, P, C]` with per-frame RoPE `positions [P, 2]`.
+
+    `between(x [B, S, P, C], layer_index) -> x` runs after each frame block, before the global block
+    (the I-Perceive fusion hooks in here). Returns {layer: `[B, S, P, 2C]`} for `cfg.kept_layers`.
+    """
     cfg = self.cfg
-    tokens = self.embed(images)
     b, s, p, c = tokens.shape
-    h, w = images.shape[2] // cfg.patch_size, images.shape[3] // cfg.patch_size
-    positions = patch_positions(h, w, cfg.patch_start_idx)  # [P, 2]
     head_dim = c // cfg.num_heads
     frame_rope = rope_tables(positions, head_dim, cfg.rope_base)
-    global_rope = rope_tables(np.tile(positions, (s, 1)), head_dim, cfg.rope_base)
+    global_rope = rope_tables(jnp.tile(jnp.asarray(positions), (s, 1)), head_dim, cfg.rope_base)
     global_mask = None if frame_mask is None else jnp.repeat(frame_mask, p, axis=1)  # [B, S*P]
 
     kept = cfg.kept_layers
@@ -80,8 +86,10 @@ class Aggregator(nnx.Module):
 
     def layer(carry, xs):
       x, buf = carry
-      f_state, g_state, slot = xs
+      f_state, g_state, slot, index = xs
       x = nnx.merge(frame_def, f_state)(x.reshape(b * s, p, c), frame_rope).reshape(b, s, p, c)
+      if between is not None:
+        x = between(x, index)
       frame_out = x
       x = nnx.merge(global_def, g_state)(x.reshape(b, s * p, c), global_rope, global_mask).reshape(b, s, p, c)
       buf = jax.lax.dynamic_update_index_in_dim(buf, jnp.concatenate([frame_out, x], -1), slot, axis=0)
@@ -89,5 +97,14 @@ class Aggregator(nnx.Module):
 
     if self.remat != "none":
       layer = jax.checkpoint(layer, policy=remat_policy(self.remat))
-    (_, buffer), _ = scan(layer, (tokens, buffer), (frame_state, global_state, jnp.asarray(slots)))
+    xs = (frame_state, global_state, jnp.asarray(slots), jnp.arange(cfg.depth))
+    (_, buffer), _ = scan(layer, (tokens, buffer), xs)
     return {layer_idx: buffer[k] for k, layer_idx in enumerate(kept)}
+
+  def __call__(self, images: Array, frame_mask: Array | None = None) -> dict[int, Array]:
+    """VGGT's aggregator; `frame_mask [B, S]` (True = real frame) keeps padded frames out of global attention."""
+    patches = self.patch_tokens(images)
+    b, s = patches.shape[:2]
+    tokens = jnp.concatenate([self.special_tokens(b, s), patches], axis=2)
+    h, w = images.shape[2] // self.cfg.patch_size, images.shape[3] // self.cfg.patch_size
+    return self.run_blocks(tokens, patch_positions(h, w, self.cfg.patch_start_idx), frame_mask)

@@ -79,3 +79,51 @@ class GeometryConfig:
     )
     base.update(overrides)
     return cls(**base)
+
+
+@dataclasses.dataclass(frozen=True)
+class IPerceiveConfig:
+  """The I-Perceive model: the geometric pathway plus semantic tokens, a latent target frame,
+  cross-pathway fusion with the VLM's KV, and the semantic heads (paper section 4, appendix C).
+
+  Defaults are the paper's model on VGGT-1B and Qwen3-VL-4B; `IPerceiveConfig.tiny()` for tests.
+  """
+
+  geometry: GeometryConfig = GeometryConfig()
+  # Semantic tokens on the patch grid, one per `semantic_pool` x `semantic_pool` patches (1 = paper).
+  semantic_pool: int = 1
+  # Fusion: geometric layer fusion_layers[j] reads the KV of VLM layer vlm_layers[j].
+  fusion_layers: tuple[int, ...] = (0, 5, 12, 18)
+  vlm_layers: tuple[int, ...] = (8, 15, 23, 35)
+  vlm_kv_heads: int = 8
+  vlm_head_dim: int = 128
+  fusion_query_heads: int | None = None  # None: one query head per KV head; a multiple of kv heads for GQA
+  fusion: str = "cross_attention"  # or "linear" (the paper's ablation)
+  fusion_rope_base_2d: float = 100.0  # observed frames: 2D rotary on queries and keys (patch-grid units)
+  fusion_rope_base_1d: float = 10000.0  # target frame: 1D rotary on the instruction keys
+  # Heads.
+  grounding_head: bool = True
+  mask_head: bool = True
+
+  def __post_init__(self):
+    if len(self.fusion_layers) != len(self.vlm_layers):
+      raise ValueError(f"fusion_layers {self.fusion_layers} and vlm_layers {self.vlm_layers} must have the same length")
+    if any(not 0 <= i < self.geometry.depth for i in self.fusion_layers) or len(set(self.fusion_layers)) != len(self.fusion_layers):
+      raise ValueError(f"fusion_layers {self.fusion_layers} must be distinct layers in [0, {self.geometry.depth})")
+    if self.fusion not in ("cross_attention", "linear"):
+      raise ValueError(f"fusion must be 'cross_attention' or 'linear', got {self.fusion!r}")
+    if self.query_heads % self.vlm_kv_heads:
+      raise ValueError(f"fusion_query_heads {self.query_heads} must be a multiple of vlm_kv_heads {self.vlm_kv_heads}")
+    if self.vlm_head_dim % 4 or self.semantic_pool < 1:
+      raise ValueError("vlm_head_dim must be divisible by 4 and semantic_pool >= 1")
+
+  @property
+  def query_heads(self) -> int:
+    return self.fusion_query_heads or self.vlm_kv_heads
+
+  @classmethod
+  def tiny(cls, **overrides) -> "IPerceiveConfig":
+    base = dict(geometry=GeometryConfig.tiny(), fusion_layers=(0, 2), vlm_layers=(8, 35), vlm_kv_heads=2,
+                vlm_head_dim=16)
+    base.update(overrides)
+    return cls(**base)

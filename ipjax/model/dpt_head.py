@@ -163,14 +163,17 @@ class DPTHead(nnx.Module):
         conv(oc[3], oc[3], 3, rngs, stride=2)])
     self.scratch = Scratch(cfg.dpt_features, oc, output_dim, rngs=rngs)
 
-  def __call__(self, layers: dict[int, Array], image_hw: tuple[int, int]) -> tuple[Array, Array]:
+  def __call__(self, layers: dict[int, Array], image_hw: tuple[int, int],
+               patch_start: int | None = None) -> tuple[Array, Array]:
+    """`patch_start`: index of the first patch token in a frame (default: after camera + registers)."""
     cfg = self.cfg
+    patch_start = cfg.patch_start_idx if patch_start is None else patch_start
     hh, ww = image_hw
     h, w = hh // cfg.patch_size, ww // cfg.patch_size
     aspect = ww / hh
     feats = []
     for k, idx in enumerate(cfg.dpt_layers):
-      x = layers[idx][:, :, cfg.patch_start_idx:].astype(jnp.float32)
+      x = layers[idx][:, :, patch_start:].astype(jnp.float32)
       b, s = x.shape[:2]
       x = self.norm(x).reshape(b * s, h, w, -1)
       x = add_uv_embedding(self.projects[k](x), aspect)

@@ -1,0 +1,206 @@
+"""The I-Perceive model (paper section 4, appendix C) on top of the geometric pathway.
+
+Frames: the S observed frames (start first, then context; padded frames marked False in
+`frame_mask`), then one latent target frame appended last, so the model sees S + 1 frames.
+Tokens per frame: `[camera(1), registers(R), semantic(Ns), patches(h*w)]`. The observed frames'
+patches come from DINOv2; the target frame's are learned (a token plus its own learned position
+grid, interpolated to the input grid by DINOv2's rule) and the target has its own camera and
+register tokens. Semantic tokens (one learned token per frame kind, placed on the patch grid, one
+per `semantic_pool`^2 patches) share the patches' RoPE positions, so frame attention grounds them
+in their frame's content, and global attention spreads them across frames.
+
+Fusion: after frame block `fusion_layers[j]` (before the global block of that layer), the semantic
+tokens of every observed frame cross-attend to that frame's VLM image KV of VLM layer
+`vlm_layers[j]`, and the target frame's semantic tokens to the instruction KV (ipjax/model/fusion.py).
+
+Inputs (shapes static under jit):
+  images      [B, S, H, W, 3] float in [0, 1], observed frames only (the target image never enters)
+  frame_mask  [B, S] bool, True for real frames (frame 0 is always real)
+  kv          dict (or None: no fusion, the geometric pathway alone) with
+    image_k, image_v  [B, L, S, T_img, kv_heads, head_dim]   L = len(vlm_layers), in their order
+    image_valid       [B, S, T_img] bool
+    image_grid        [B, S, 2] int (VLM token grid h, w) or image_pos [B, S, T_img, 2] (patch-grid frame)
+    text_k, text_v    [B, L, T_txt, kv_heads, head_dim]
+    text_valid        [B, T_txt] bool
+Outputs: everything per frame over the S + 1 frames (target last), see `IPerceive.__call__`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from ipjax.model.aggregator import Aggregator
+from ipjax.model.camera_head import CameraHead
+from ipjax.model.config import IPerceiveConfig
+from ipjax.model.dino import interpolate_pos_embed
+from ipjax.model.dpt_head import DPTHead
+from ipjax.model.fusion import CrossFusion, LinearFusion
+from ipjax.model.rope import patch_positions
+from ipjax.model.semantic_heads import GroundingHead, MaskHead
+from ipjax.vlm.image_policy import vlm_token_positions
+
+Array = jax.Array
+
+
+def semantic_grid(h: int, w: int, pool: int) -> tuple[int, int]:
+  return -(-h // pool), -(-w // pool)
+
+
+def semantic_positions(h: int, w: int, pool: int) -> np.ndarray:
+  """Cell centres `[hs*ws, 2]` of the semantic grid, in patch units (patch (i, j) at (i, j))."""
+  hs, ws = semantic_grid(h, w, pool)
+  ys, xs = np.meshgrid((np.arange(hs) + 0.5) * pool - 0.5, (np.arange(ws) + 0.5) * pool - 0.5, indexing="ij")
+  return np.stack([ys.reshape(-1), xs.reshape(-1)], axis=-1)
+
+
+def semantic_to_patch_index(h: int, w: int, pool: int) -> np.ndarray:
+  """For each patch (row-major), the index of the semantic cell that covers it."""
+  _, ws = semantic_grid(h, w, pool)
+  ys, xs = np.meshgrid(np.arange(h) // pool, np.arange(w) // pool, indexing="ij")
+  return (ys * ws + xs).reshape(-1)
+
+
+def stacked_fusion(cfg: IPerceiveConfig, dtype, attention_impl: str, rngs: nnx.Rngs):
+  cls = CrossFusion if cfg.fusion == "cross_attention" else LinearFusion
+  dim = cfg.geometry.embed_dim
+
+  @nnx.split_rngs(splits=len(cfg.fusion_layers))
+  @nnx.vmap(in_axes=(0,), out_axes=0)
+  def make(r: nnx.Rngs):
+    return cls(dim, cfg.vlm_kv_heads, cfg.vlm_head_dim, query_heads=cfg.query_heads, dtype=dtype,
+               rope_base_2d=cfg.fusion_rope_base_2d, rope_base_1d=cfg.fusion_rope_base_1d,
+               attention_impl=attention_impl, rngs=r)
+
+  return make(rngs)
+
+
+class IPerceive(nnx.Module):
+  def __init__(self, cfg: IPerceiveConfig = IPerceiveConfig(), *, dtype=jnp.float32,
+               attention_impl: str = "auto", remat: str = "none", rngs: nnx.Rngs):
+    self.cfg = cfg
+    g = cfg.geometry
+    dim = g.embed_dim
+    # VGGT's modules, with VGGT's names: initialised from a VGGT checkpoint as they are.
+    self.aggregator = Aggregator(g, dtype=dtype, attention_impl=attention_impl, remat=remat, rngs=rngs)
+    self.camera_head = CameraHead(g, attention_impl=attention_impl, remat=remat, rngs=rngs) if g.camera_head else None
+    self.depth_head = DPTHead(g, 2, "exp", rngs=rngs) if g.depth_head else None
+    self.point_head = DPTHead(g, 4, "inv_log", rngs=rngs) if g.point_head else None
+    # New in I-Perceive.
+    normal = lambda *shape: 0.02 * jax.random.normal(rngs.params(), shape)
+    self.semantic_token = nnx.Param(normal(1, 2, 1, dim))  # slot 0: observed frames, slot 1: target
+    self.target_camera_token = nnx.Param(normal(1, 1, 1, dim))
+    self.target_register_token = nnx.Param(normal(1, 1, g.num_register_tokens, dim))
+    self.target_patch_token = nnx.Param(normal(1, 1, dim))
+    self.target_pos_embed = nnx.Param(normal(1, 1 + g.patch_grid ** 2, dim))  # DINOv2 layout (cls slot unused)
+    self.fusion = stacked_fusion(cfg, dtype, attention_impl, rngs) if cfg.fusion_layers else None
+    self.grounding_head = GroundingHead(2 * dim, g.patch_size, rngs=rngs) if cfg.grounding_head else None
+    self.mask_head = MaskHead(2 * dim, g.patch_size, rngs=rngs) if cfg.mask_head else None
+
+  # -------------------------------------------------------------------------------------------- tokens
+
+  def _tokens(self, images: Array) -> tuple[Array, int, int]:
+    """All frames' tokens `[B, S+1, P, C]` (target last); returns (tokens, h, w)."""
+    g = self.cfg.geometry
+    b, s = images.shape[:2]
+    h, w = images.shape[2] // g.patch_size, images.shape[3] // g.patch_size
+    hs, ws = semantic_grid(h, w, self.cfg.semantic_pool)
+    dim = g.embed_dim
+    observed = jnp.concatenate([
+        self.aggregator.special_tokens(b, s),
+        jnp.broadcast_to(self.semantic_token[:, 0:1], (b, s, hs * ws, dim)),
+        self.aggregator.patch_tokens(images)], axis=2)
+    target_patches = self.target_patch_token[...] + interpolate_pos_embed(self.target_pos_embed[...], h, w)[:, 1:]
+    target = jnp.concatenate([
+        self.target_camera_token[...][:, :, 0], self.target_register_token[...][:, 0],
+        jnp.broadcast_to(self.semantic_token[:, 1], (1, hs * ws, dim)), target_patches], axis=1)
+    target = jnp.broadcast_to(target[:, None], (b, 1) + target.shape[1:])
+    return jnp.concatenate([observed, target], axis=1), h, w
+
+  # -------------------------------------------------------------------------------------------- fusion
+
+  def _fusion_hook(self, kv: dict, s: int, h: int, w: int):
+    """`between(x, layer)` for the aggregator: the fusion at the configured layers, identity elsewhere."""
+    cfg, g = self.cfg, self.cfg.geometry
+    pool = cfg.semantic_pool
+    ns = int(np.prod(semantic_grid(h, w, pool)))
+    sem = slice(g.patch_start_idx, g.patch_start_idx + ns)
+    q_pos = jnp.asarray(semantic_positions(h, w, pool), jnp.float32)
+    b = kv["image_k"].shape[0]
+    t_img, t_txt = kv["image_k"].shape[3], kv["text_k"].shape[2]
+    if "image_pos" in kv:
+      img_pos = jnp.asarray(kv["image_pos"], jnp.float32)
+    else:
+      img_pos, _ = vlm_token_positions(kv["image_grid"], (h, w), t_img)
+    img_pos = img_pos.reshape(b * s, t_img, 2)
+    img_valid = kv["image_valid"].reshape(b * s, t_img)
+    txt_pos = jnp.broadcast_to(jnp.arange(t_txt, dtype=jnp.float32), (b, t_txt))
+    slots = np.full((g.depth,), -1, np.int32)
+    slots[list(cfg.fusion_layers)] = np.arange(len(cfg.fusion_layers))
+    slots = jnp.asarray(slots)
+    fusion_def, fusion_state = nnx.split(self.fusion)
+
+    def fuse(x: Array, j: Array) -> Array:
+      layer = nnx.merge(fusion_def, jax.tree.map(lambda a: a[j], fusion_state))
+      take = lambda a: jax.lax.dynamic_index_in_dim(a, j, axis=1, keepdims=False)
+      obs = x[:, :s, sem].reshape(b * s, ns, -1)
+      obs = layer(obs, take(kv["image_k"]).reshape(b * s, t_img, *kv["image_k"].shape[-2:]),
+                  take(kv["image_v"]).reshape(b * s, t_img, *kv["image_v"].shape[-2:]), img_valid, q_pos, img_pos)
+      tgt = layer(x[:, s, sem], take(kv["text_k"]), take(kv["text_v"]), kv["text_valid"], None, txt_pos)
+      semantic = jnp.concatenate([obs.reshape(b, s, ns, -1), tgt[:, None]], axis=1)
+      return x.at[:, :, sem].set(semantic.astype(x.dtype))
+
+    def between(x: Array, layer_index: Array) -> Array:
+      j = slots[layer_index]
+      return jax.lax.cond(j >= 0, lambda x: fuse(x, jnp.maximum(j, 0)), lambda x: x, x)
+
+    return between
+
+  # -------------------------------------------------------------------------------------------- forward
+
+  def __call__(self, images: Array, frame_mask: Array | None = None, kv: dict | None = None) -> dict:
+    """-> dict over the S + 1 frames (target last):
+
+    - `pose_enc [B, S+1, 9]`, `pose_enc_list` (per refinement), `target_pose_enc [B, 9]`;
+    - `depth [B, S+1, H, W, 1]`, `depth_conf`, `world_points [B, S+1, H, W, 3]`, `world_points_conf`;
+    - `grounding`: `heatmap [B, S+1, h, w]`, `visibility [B, S+1]`, `point [B, S+1, 2]` (x, y px);
+    - `mask_logits [B, S+1, H, W]`; `layers` {layer: `[B, S+1, P, 2C]`}; `frame_mask [B, S+1]`.
+    """
+    cfg, g = self.cfg, self.cfg.geometry
+    b, s = images.shape[:2]
+    if frame_mask is None:
+      frame_mask = jnp.ones((b, s), bool)
+    full_mask = jnp.concatenate([frame_mask.astype(bool), jnp.ones((b, 1), bool)], axis=1)
+    tokens, h, w = self._tokens(images)
+    pool = cfg.semantic_pool
+    ns = int(np.prod(semantic_grid(h, w, pool)))
+    positions = np.concatenate([
+        np.zeros((g.patch_start_idx, 2)), semantic_positions(h, w, pool) + 1,
+        patch_positions(h, w, 0)], axis=0)  # VGGT's convention: patches at +1, specials at 0
+    between = None
+    if kv is not None and self.fusion is not None:
+      between = self._fusion_hook(kv, s, h, w)
+    layers = self.aggregator.run_blocks(tokens, positions, full_mask, between)
+
+    out: dict = {"layers": layers, "frame_mask": full_mask}
+    hw = images.shape[2:4]
+    patch_start = g.patch_start_idx + ns
+    if self.camera_head is not None:
+      poses = self.camera_head(layers[g.depth - 1], full_mask)
+      out.update(pose_enc_list=poses, pose_enc=poses[-1], target_pose_enc=poses[-1][:, -1])
+    if self.depth_head is not None:
+      out["depth"], out["depth_conf"] = self.depth_head(layers, hw, patch_start)
+    if self.point_head is not None:
+      out["world_points"], out["world_points_conf"] = self.point_head(layers, hw, patch_start)
+    if self.grounding_head is not None or self.mask_head is not None:
+      last = layers[g.depth - 1]
+      patches = last[:, :, patch_start:]
+      semantic = last[:, :, g.patch_start_idx:patch_start][:, :, semantic_to_patch_index(h, w, pool)]
+      grid = jnp.concatenate([patches, semantic], axis=-1).reshape(b, s + 1, h, w, -1)
+      if self.grounding_head is not None:
+        out["grounding"] = self.grounding_head(grid, last[:, :, 0])
+      if self.mask_head is not None:
+        out["mask_logits"] = self.mask_head(grid)
+    return out
