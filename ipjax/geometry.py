@@ -258,6 +258,27 @@ def pose_encoding_to_extri_intri(pose_encoding: Array, image_size_hw: tuple[int,
   return extrinsics, intrinsics
 
 
+def unproject_depth(depth: Array, extrinsics: Array, intrinsics: Array) -> Array:
+  """Planar depth maps `[..., H, W]` -> world points `[..., H, W, 3]`.
+
+  Pixel (i, j) is the ray through its centre (u, v) = (j + 0.5, i + 0.5) (corner-origin pixel
+  coordinates, the convention of `ipjax.data`); X_c = ((u - cx) d / fx, (v - cy) d / fy, d) and
+  X_w = R^T (X_c - t) for world-to-camera extrinsics `[..., 3, 4]`. (VGGT's own helper uses u = j,
+  a half-pixel shift.) Zero depth gives the camera centre; mask those points with `depth > 0`.
+  """
+  xp = array_namespace(depth, extrinsics, intrinsics)
+  d = _as_float(xp, depth)
+  e, k = _as_float(xp, extrinsics), _as_float(xp, intrinsics)
+  h, w = d.shape[-2:]
+  u = xp.arange(w, dtype=d.dtype) + 0.5
+  v = xp.arange(h, dtype=d.dtype) + 0.5
+  fx, fy = k[..., 0, 0, None, None], k[..., 1, 1, None, None]
+  cx, cy = k[..., 0, 2, None, None], k[..., 1, 2, None, None]
+  cam = xp.stack([(u[None, :] - cx) * d / fx, (v[:, None] - cy) * d / fy, d], axis=-1)  # [..., H, W, 3]
+  rot, t = e[..., None, None, :3, :3], e[..., None, None, :3, 3]
+  return ((cam - t)[..., None, :] @ rot)[..., 0, :]
+
+
 # ------------------------------------------------------------------------------------------------- distances
 
 def _safe_norm(xp, v):

@@ -244,3 +244,22 @@ def test_geometry_does_not_import_jax():
           "g.extri_intri_to_pose_encoding(np.eye(4)[:3], np.eye(3), (2, 2)); "
           "assert 'jax' not in sys.modules, 'jax imported'")
   subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_unproject_depth_reprojects_to_pixel_centres():
+  rng = np.random.default_rng(10)
+  e = random_extrinsics(rng, 2)
+  k = g.intrinsics_matrix(np.array([40.0, 55.0]), np.array([42.0, 50.0]), np.array([16.0, 15.0]),
+                          np.array([12.0, 13.0]))
+  depth = rng.uniform(0.5, 5.0, (2, 24, 32))
+  pts = g.unproject_depth(depth, e, k)
+  assert pts.shape == (2, 24, 32, 3)
+  cam = g.transform_points(e, pts.reshape(2, -1, 3)).reshape(2, 24, 32, 3)
+  np.testing.assert_allclose(cam[..., 2], depth, rtol=1e-12)
+  u = cam[..., 0] / cam[..., 2] * k[:, None, None, 0, 0] + k[:, None, None, 0, 2]
+  v = cam[..., 1] / cam[..., 2] * k[:, None, None, 1, 1] + k[:, None, None, 1, 2]
+  np.testing.assert_allclose(u, np.broadcast_to(np.arange(32) + 0.5, (2, 24, 32)), atol=1e-9)
+  np.testing.assert_allclose(v, np.broadcast_to((np.arange(24) + 0.5)[:, None], (2, 24, 32)), atol=1e-9)
+  pj = jax.jit(g.unproject_depth)(jnp.asarray(depth, jnp.float32), jnp.asarray(e, jnp.float32),
+                                  jnp.asarray(k, jnp.float32))
+  np.testing.assert_allclose(np.asarray(pj), pts, rtol=1e-5, atol=1e-4)
