@@ -14,7 +14,7 @@ axis (for `lax.scan`); torch has `group.{i}.<rest>`. The mapping expands one ipj
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 
 import numpy as np
 from flax import nnx
@@ -74,10 +74,16 @@ class KeyMap:
 
 @dataclasses.dataclass(frozen=True)
 class ModelTable:
-  """What differs between the two namings: renames of module paths, and the stacked groups."""
+  """What differs between the two namings: renames of module paths, and the stacked groups.
+
+  A stacked group that sits under a renamed prefix needs its own exact rename too (the group's torch
+  path is looked up by the group's full ipjax path). `leaf_rules` adds or overrides `LEAF_RULES`
+  entries for this model's own module classes.
+  """
 
   renames: tuple[tuple[str, str], ...]  # (ipjax module path, torch module path), dotted
   stacked: tuple[str, ...]  # dotted ipjax paths of stacked block groups
+  leaf_rules: Mapping[str, Mapping[str, LeafRule]] = dataclasses.field(default_factory=dict)
 
 
 def _key(path: Iterable) -> str:
@@ -92,7 +98,8 @@ def build_key_maps(abstract_model: nnx.Module, table: ModelTable) -> list[KeyMap
   for path, var in nnx.to_flat_state(nnx.state(abstract_model, nnx.Param)):
     path = tuple(str(p) for p in path)
     module_path, leaf = _key(path[:-1]), path[-1]
-    rule = LEAF_RULES.get(module_class.get(module_path, ""), {}).get(leaf, LeafRule(leaf))
+    cls = module_class.get(module_path, "")
+    rule = {**LEAF_RULES.get(cls, {}), **table.leaf_rules.get(cls, {})}.get(leaf, LeafRule(leaf))
     torch_module = module_path
     for src, dst in renames:
       if torch_module == src or torch_module.startswith(src + "."):
