@@ -60,6 +60,7 @@ SKIPPED_PREFIXES = ("lm_head.",)
 INDEX = "model.safetensors.index.json"
 DTYPES = {"float32": np.dtype(np.float32), "bfloat16": np.dtype(ml_dtypes.bfloat16),
           "float16": np.dtype(np.float16)}
+SAFETENSORS_DTYPES = {"F32": "float32", "BF16": "bfloat16", "F16": "float16", "F64": "float64"}
 
 
 def abstract_model(cfg: Qwen3VLConfig) -> Qwen3VL:
@@ -109,7 +110,7 @@ class HFFolder:
         sl = handle.get_slice(key)
         self._where[key] = name
         self.shapes[key] = tuple(sl.get_shape())
-        self.dtypes[key] = sl.get_dtype()
+        self.dtypes[key] = SAFETENSORS_DTYPES.get(sl.get_dtype(), sl.get_dtype())
 
   def __getitem__(self, key: str) -> np.ndarray:
     return self._files[self._where[key]].get_tensor(key)
@@ -251,17 +252,19 @@ def _export_cli(args) -> int:
   with open(cfg_file) as f:
     config_dict = json.load(f)
   params = load_params(args.src)
-  bar = tqdm(desc="writing shards", unit="shard")
+  bars = []
 
-  def progress(i, n):
-    bar.total = n
-    bar.update(1)
+  def progress(i, n):  # the bar starts with the first shard, so input errors stay one line
+    if not bars:
+      bars.append(tqdm(total=n, desc="writing shards", unit="shard"))
+    bars[0].update(1)
 
   try:
     report = export_hf(params, config_dict, args.out, base=args.base, dtype=args.dtype, lora_alpha=args.lora_alpha,
                        max_shard_bytes=int(args.max_shard_gb * 2 ** 30), progress=progress)
   finally:
-    bar.close()
+    for bar in bars:
+      bar.close()
   print(f"wrote {report['tensors']} tensors ({report['bytes'] / 1e9:.2f} GB {report['dtype']}, {report['shards']} "
         f"shard(s)) -> {args.out}")
   return 0
