@@ -104,10 +104,13 @@ def test_normalisation_and_intrinsics_are_consistent(data_dir):
     slots = list(range(n)) + [S]
     np.testing.assert_allclose(geometry.camera_centers(batch["extrinsics"][b, slots].astype(np.float64)) * s,
                                geometry.camera_centers(rel[list(range(n)) + [-1]]), atol=2e-5 * max(1.0, s))
-    # Mean distance of the valid observed points from the start camera is 1.
+    # The scale is the mean distance from the start camera of the observed frames' depth points.
+    metric = geometry.unproject_depth(sample.depth[:n].astype(np.float64), rel[:n], sample.intrinsics[:n])
+    assert s == pytest.approx(np.linalg.norm(metric[sample.depth[:n] > 0], axis=-1).mean(), rel=1e-5)
+    # ... so the resized, normalised points have mean distance 1 (up to nearest-neighbour resampling).
     pts = geometry.unproject_depth(batch["depth"][b, :n].astype(np.float64), batch["extrinsics"][b, :n],
                                    batch["intrinsics"][b, :n])
-    assert np.linalg.norm(pts[batch["depth_mask"][b, :n]], axis=-1).mean() == pytest.approx(1.0, abs=1e-4)
+    assert np.linalg.norm(pts[batch["depth_mask"][b, :n]], axis=-1).mean() == pytest.approx(1.0, abs=2e-2)
     # A world point projects to corresponding pixels in the stored and the resized frames (u' = u * W'/W).
     box_c = sample.target_box[:3]
     w2c = geometry.cam_to_world_to_extrinsics(sample.cam_to_world[-1])
@@ -209,6 +212,19 @@ def test_augmentation_changes_pixels_not_geometry(data_dir):
   np.testing.assert_allclose(y["extrinsics"][..., :3], x["extrinsics"][..., :3], atol=1e-6)
   # The target image is never jittered: it is the plain render, only cropped.
   assert not np.array_equal(x["target_image"], y["target_image"])
+
+
+def test_scene_scale_subsampling_is_unbiased():
+  # A fronto-parallel plane at depth 2 seen by an identity camera: the subsampled grid (step 3) must
+  # unproject to the same points as the full grid at those pixels.
+  k = np.array([[[50.0, 0, 64], [0, 50.0, 48], [0, 0, 1]]])
+  depth = np.full((1, 96, 128), 2.0)
+  ext = np.eye(4)[None, :3]
+  full = geometry.unproject_depth(depth, ext, k)[0]
+  sub = np.linalg.norm(full[1::3, 1::3], axis=-1)
+  want = sub.sum() / (sub.size + 1e-3)  # VGGT's denominator
+  assert pipeline._scene_scale(depth, ext, k, max_points=96 * 128 // 9 + 10) == pytest.approx(want, rel=1e-12)
+  assert pipeline._scene_scale(np.zeros((1, 4, 4)), ext, k) == 1.0
 
 
 def test_world_points_option(data_dir):

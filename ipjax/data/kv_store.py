@@ -28,7 +28,7 @@ import numpy as np
 from array_record.python import array_record_module
 
 from ipjax.data import blob
-from ipjax.data.records import ShardReaders, write_json_atomic
+from ipjax.data.records import WRITER_OPTIONS, ShardReaders, write_json_atomic
 
 MAGIC = b"IPKV"
 FORMAT_VERSION = 1
@@ -186,7 +186,7 @@ class KVWriter:
     self.path = os.path.join(kv_dir, shard_name + SHARD_SUFFIX)
     if os.path.exists(os.path.join(kv_dir, shard_name + INDEX_SUFFIX)):
       raise FileExistsError(f"KV shard {self.path} already exists and is complete")
-    self._writer = array_record_module.ArrayRecordWriter(self.path, "group_size:1")
+    self._writer = array_record_module.ArrayRecordWriter(self.path, WRITER_OPTIONS)
     self._index: dict[str, int] = {}
     self._checked = False
     self._closed = False

@@ -279,30 +279,34 @@ def prepare(sample: Sample, cfg: DataConfig, rng: np.random.Generator, train: bo
     return _resize(a[y0:y1, x0:x1], (out_h, out_w), nearest)
 
   f = sample.num_frames
-  frames = [view(sample.images[i], False) for i in range(f)]
+  # Jitter at whichever resolution is smaller (it commutes with resampling up to clipping).
+  jitter_first = (y1 - y0) * (x1 - x0) < out_h * out_w
+  params = [None] * f
   if augment:
     shared = rng.random() < cfg.p_same_jitter
-    params = _jitter_params(cfg, rng)
-    for i in range(n_obs):
-      frames[i] = _apply_jitter(frames[i], params if shared else (params if i == 0 else _jitter_params(cfg, rng)))
-  k = np.asarray(sample.intrinsics, np.float64).copy()
-  k[:, 0, 0] *= sx
-  k[:, 0, 2] = (k[:, 0, 2] - x0) * sx
-  k[:, 1, 1] *= sy
-  k[:, 1, 2] = (k[:, 1, 2] - y0) * sy
+    first = _jitter_params(cfg, rng)
+    params[:n_obs] = [first if shared or i == 0 else _jitter_params(cfg, rng) for i in range(n_obs)]
+  frames = []
+  for i in range(f):
+    window = sample.images[i, y0:y1, x0:x1]
+    if jitter_first:
+      frames.append(_resize(_apply_jitter(window, params[i]), (out_h, out_w), False))
+    else:
+      frames.append(_apply_jitter(_resize(window, (out_h, out_w), False), params[i]))
+  k_win = np.asarray(sample.intrinsics, np.float64).copy()  # intrinsics of the window, in stored pixels
+  k_win[:, 0, 2] -= x0
+  k_win[:, 1, 2] -= y0
+  k = k_win.copy()
+  k[:, 0, :] *= np.array([sx, 1.0, sx])
+  k[:, 1, :] *= np.array([1.0, sy, sy])
   ext = geometry.relative_extrinsics(geometry.cam_to_world_to_extrinsics(sample.cam_to_world), ref_index=0)
+  scale = 1.0
+  if cfg.normalize_scale and sample.depth is not None:
+    scale = _scene_scale(sample.depth[:n_obs, y0:y1, x0:x1], ext[:n_obs], k_win[:n_obs])
+  ext[..., 3] /= scale
   depth = None
   if sample.depth is not None:
-    depth = np.stack([view(sample.depth[i], True) for i in range(f)]).astype(np.float64)
-  scale = 1.0
-  if cfg.normalize_scale and depth is not None:
-    pts = geometry.unproject_depth(depth[:n_obs], ext[:n_obs], k[:n_obs])
-    valid = depth[:n_obs] > 0
-    if valid.any():
-      scale = float(np.clip(np.linalg.norm(pts[valid], axis=-1).sum() / (valid.sum() + 1e-3), 1e-6, 1e6))
-  ext[..., 3] /= scale
-  if depth is not None:
-    depth = depth / scale
+    depth = np.stack([view(sample.depth[i], True) for i in range(f)]).astype(np.float32) / np.float32(scale)
   pose_enc = geometry.extri_intri_to_pose_encoding(ext, k, (out_h, out_w))
   if not np.all(np.isfinite(pose_enc)):
     raise SampleError(sid, "cam_to_world", "pose encoding is not finite after normalisation")
@@ -363,6 +367,24 @@ def prepare(sample: Sample, cfg: DataConfig, rng: np.random.Generator, train: bo
   if cfg.load_kv:
     ex.update(_pad_kv(sid, kv, n_obs, cfg))
   return ex
+
+
+def _scene_scale(depth: np.ndarray, ext: np.ndarray, k: np.ndarray, max_points: int = 40000) -> float:
+  """Mean distance from the start camera of the valid points of depth maps [N, h, w] (at most
+  ~max_points per frame, on a regular pixel grid), clamped to [1e-6, 1e6]; 1 without valid points."""
+  h, w = depth.shape[1:]
+  step = max(1, int(math.ceil(math.sqrt(h * w / max_points))))
+  d = depth[:, step // 2::step, step // 2::step].astype(np.float64)
+  # Pixel (i, j) of the subsampled grid is stored pixel (i * step + step // 2, j * step + step // 2).
+  ks = k.copy()
+  ks[:, :2, :2] /= step
+  ks[:, :2, 2] = (k[:, :2, 2] - step // 2 - 0.5) / step + 0.5
+  valid = d > 0
+  if not valid.any():
+    return 1.0
+  pts = geometry.unproject_depth(d, ext, ks)
+  total = float(np.sqrt(np.sum(pts[valid] ** 2, axis=-1)).sum())
+  return float(np.clip(total / (valid.sum() + 1e-3), 1e-6, 1e6))
 
 
 def _pad_kv(sid: str, kv: SampleKV, n_obs: int, cfg: DataConfig) -> dict[str, np.ndarray]:

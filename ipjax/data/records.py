@@ -39,6 +39,9 @@ MAGIC = b"IPJS"
 MANIFEST = "manifest.json"
 SHARD_SUFFIX = ".array_record"
 _RANDOM_ACCESS = "readahead_buffer_size:0,max_parallelism:0"
+# One record per chunk for random access; no compression: images are PNG/JPEG already and KV bits
+# barely compress, while zstd would double the read time of a KV record.
+WRITER_OPTIONS = "group_size:1,uncompressed"
 
 
 # ------------------------------------------------------------------------------------------ encode / decode
@@ -173,7 +176,7 @@ class ShardWriter:
     self.shard_name, self.split = shard_name, split
     self.image_format, self.jpeg_quality = image_format, jpeg_quality
     self.path = os.path.join(self.dir, shard_name + SHARD_SUFFIX)
-    self._writer = array_record_module.ArrayRecordWriter(self.path, "group_size:1")
+    self._writer = array_record_module.ArrayRecordWriter(self.path, WRITER_OPTIONS)
     self._ids: list[str] = []
     self._scenes: list[str] = []
     self._frames: list[int] = []
