@@ -68,6 +68,9 @@ class SynthConfig:
   min_start_frac: float = 0.004  # a "visible" target covers at least this much of the start view
   path_range: tuple[float, float] = (1.0, 8.0)  # geodesic start-to-target distance, metres
   probe: int = 4  # probe renders are this many times smaller
+  # Start and context views look elsewhere unless they have this median depth (m) and furniture share.
+  min_view_depth: float = 1.5
+  min_view_furniture: float = 0.08
   max_tries: int = 30
 
   def __post_init__(self):
@@ -119,12 +122,20 @@ class _Context:
     self.plan = FloorPlan(self.occ, cfg.robot_radius, cfg.max_eye_height)
     self.hw = (cfg.height, cfg.width)
     self.probe_hw = (max(4, cfg.height // cfg.probe), max(4, cfg.width // cfg.probe))
+    self.free_standing = np.array([o.instance_id for o in scene.furniture() if o.category not in ins.ON_WALL])
 
-  def probe(self, c2w, k, only=None):
+  def probe(self, c2w, k, only=None, with_depth=False):
+    """Instance ids (and depth) of a low-resolution render, for cheap visibility checks."""
     s = self.probe_hw[1] / self.hw[1]
     kp = k.copy()
     kp[:2] *= np.array([[s], [self.probe_hw[0] / self.hw[0]]])
-    return render(self.scene, c2w, kp, self.probe_hw, shade=False, only=only).instance
+    r = render(self.scene, c2w, kp, self.probe_hw, shade=False, only=only)
+    return (r.instance, r.depth) if with_depth else r.instance
+
+  def open_view(self, inst: np.ndarray, depth: np.ndarray) -> bool:
+    """A view that shows some of the room: not a bare wall, nor one thing right in front of the camera."""
+    furniture = float(np.isin(inst, self.free_standing).mean())
+    return float(np.median(depth)) >= self.cfg.min_view_depth and furniture >= self.cfg.min_view_furniture
 
   def collision_free(self, eye) -> bool:
     eye = np.asarray(eye)
@@ -192,8 +203,9 @@ def _start_pose(ctx: _Context, target_id: int, target_c2w: np.ndarray, hidden: b
         yaw = toward + math.radians(float(rng.normal(0, 15)))
       pitch = math.radians(float(rng.uniform(-22, 3)))
       c2w = _camera(eye, yaw, pitch)
-      seen = float((ctx.probe(c2w, k) == target_id).mean())
-      if hidden and seen > 0 or not hidden and seen < cfg.min_start_frac:
+      inst, depth = ctx.probe(c2w, k, with_depth=True)
+      seen = float((inst == target_id).mean())
+      if hidden and seen > 0 or not hidden and seen < cfg.min_start_frac or not ctx.open_view(inst, depth):
         continue
       full = render(ctx.scene, c2w, k, ctx.hw)
       seen = float((full.instance == target_id).mean())
@@ -266,12 +278,16 @@ def make_sample(ctx: _Context, index: int, rng: np.random.Generator) -> Sample |
   for s in np.sort(rng.uniform(0.1, 0.92, n_ctx)) * length:
     xy, heading = point_along(path, s)
     z = float(np.clip(h0 + (h1 - h0) * s / max(length, 1e-9) + rng.normal(0, 0.05), 0.3, cfg.max_eye_height))
-    yaw = math.atan2(heading[1], heading[0]) + math.radians(float(rng.normal(0, 30)))
-    pitch = math.radians(float(rng.normal(-8, 7)))
     eye = np.array([xy[0], xy[1], z])
     if not ctx.collision_free(eye):
       return None
-    cams.append(_camera(eye, yaw, pitch))
+    for attempt in range(4):  # roughly along the path, turning further away from a close wall each try
+      yaw = math.atan2(heading[1], heading[0]) + math.radians(float(rng.normal(0, 30 + 25 * attempt)))
+      pitch = math.radians(float(rng.normal(-8, 7)))
+      cam = _camera(eye, yaw, pitch)
+      if ctx.open_view(*ctx.probe(cam, k, with_depth=True)):
+        break
+    cams.append(cam)
   cams.append(target_c2w)
   renders = [start_render] + [render(scene, c, k, ctx.hw) for c in cams[1:]]
   if not (renders[-1].instance == target.instance_id).any():
