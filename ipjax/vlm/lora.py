@@ -15,13 +15,15 @@ Dropout acts on the adapter's input only (as PEFT) and needs an explicit key: th
 `dropout_key` down; without a key (evaluation) it is off.
 
 `merge_lora` folds trained adapters into the base kernels (W + scale A B) for export to an HF folder;
-`adapter_state` initialises only the adapters of a model whose base weights come from a checkpoint.
+`with_base_params` builds a LoRA model from base weights (e.g. a converted checkpoint) and fresh
+adapters (`adapter_state`) without initialising the base.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import zlib
 from collections.abc import Callable, Iterable, Mapping
 
 import jax
@@ -74,6 +76,12 @@ class LoRAConfig:
     return cls(**d)
 
 
+def init_a(key: Array, shape: tuple[int, ...]) -> Array:
+  """A `[..., in, rank]`: uniform in +-1/sqrt(in) (B is zero)."""
+  bound = 1.0 / math.sqrt(shape[-2])
+  return jax.random.uniform(key, shape, jnp.float32, -bound, bound)
+
+
 class LoRALinear(nnx.Module):
   """`nnx.Linear` plus a low-rank adapter (module docstring). x `[..., in]` -> `[..., out]`."""
 
@@ -85,9 +93,7 @@ class LoRALinear(nnx.Module):
     self.dropout = lora.dropout
     self.kernel = nnx.Param(nnx.initializers.lecun_normal()(rngs.params(), (in_features, out_features)))
     self.bias = nnx.Param(jnp.zeros((out_features,), jnp.float32)) if use_bias else None
-    bound = 1.0 / math.sqrt(in_features)
-    self.lora_a = nnx.LoRAParam(jax.random.uniform(rngs.params(), (in_features, lora.rank), jnp.float32,
-                                                   -bound, bound))
+    self.lora_a = nnx.LoRAParam(init_a(rngs.params(), (in_features, lora.rank)))
     self.lora_b = nnx.LoRAParam(jnp.zeros((lora.rank, out_features), jnp.float32))
 
   def __call__(self, x: Array, dropout_key: Array | None = None) -> Array:
@@ -145,17 +151,23 @@ def merge_lora(params: Mapping[tuple[str, ...], object], lora: LoRAConfig | floa
   return out
 
 
-def adapter_state(factory: Callable[[nnx.Rngs], nnx.Module], seed: int = 0) -> nnx.State:
-  """Freshly initialised adapters (`nnx.LoRAParam` state) of `factory(rngs)`, without materialising the base.
+def adapter_state(model: nnx.Module, seed: int = 0) -> dict[tuple[str, ...], np.ndarray]:
+  """Fresh adapters for `model` (abstract or concrete): {path: array}, A uniform in +-1/sqrt(in), B zero.
 
-  The whole constructor is traced under `jax.jit` but only the adapters are returned, so XLA drops
-  the base weights' random initialisation (a 4B model costs nothing but its adapters here).
+  Only the adapters' shapes are read, so a 4B model's base weights are never initialised or touched.
+  Host-side numpy draws (no XLA compile per shape), seeded per path so traversal order does not matter.
   """
-  @jax.jit
-  def init(key):
-    return nnx.state(factory(nnx.Rngs(key)), nnx.LoRAParam)
-
-  return init(jax.random.key(seed, impl="unsafe_rbg"))
+  out = {}
+  for path, var in nnx.to_flat_state(nnx.state(model, nnx.LoRAParam)):
+    key = tuple(map(str, path))
+    shape = tuple(var.shape)
+    if key[-1] == "lora_a":
+      rng = np.random.default_rng([seed, zlib.crc32(".".join(key).encode())])
+      bound = 1.0 / math.sqrt(shape[-2])
+      out[key] = rng.uniform(-bound, bound, shape).astype(np.float32)
+    else:
+      out[key] = np.zeros(shape, np.float32)
+  return out
 
 
 def with_base_params(factory: Callable[[nnx.Rngs], nnx.Module], base: Mapping[tuple[str, ...], object],
@@ -169,10 +181,10 @@ def with_base_params(factory: Callable[[nnx.Rngs], nnx.Module], base: Mapping[tu
   missing = [p for p, v in flat if not isinstance(v, nnx.LoRAParam) and tuple(map(str, p)) not in base]
   if missing:
     raise KeyError(f"{len(missing)} base parameter(s) missing, e.g. {'.'.join(map(str, missing[0]))}")
-  adapters = {tuple(map(str, p)): v for p, v in nnx.to_flat_state(adapter_state(factory, seed))}
+  adapters = adapter_state(model, seed)
   for path, var in flat:
     key = tuple(map(str, path))
-    value = adapters[key][...] if isinstance(var, nnx.LoRAParam) else base[key]
+    value = adapters[key] if isinstance(var, nnx.LoRAParam) else base[key]
     if tuple(value.shape) != tuple(var.shape):
       raise ValueError(f"{'.'.join(key)}: shape {tuple(value.shape)} vs model {tuple(var.shape)}")
     var.set_value(jnp.asarray(value, var.dtype))
