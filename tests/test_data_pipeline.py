@@ -158,7 +158,7 @@ def test_deterministic_and_seeded(data_dir):
   assert sorted(ia) == sorted(records.open_split(data_dir, "train")._ids)
 
 
-@pytest.mark.parametrize("workers", [0, 2])
+@pytest.mark.parametrize("workers", [0, pytest.param(2, marks=pytest.mark.slow)])  # worker start-up takes ~10 s
 def test_resume_exactly(data_dir, workers):
   c = cfg(data_dir, num_workers=workers)
   with make_loader(c, "train", seed=1) as loader:
