@@ -17,7 +17,7 @@ the DINOv2 LayerScale init (1.0) and the DPT head's last hidden width (32).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import torch
@@ -43,21 +43,23 @@ DINO_LAYERSCALE_INIT = 1.0
 def rope_2d_tables(pos: torch.Tensor, head_dim: int, base: float) -> tuple[torch.Tensor, torch.Tensor]:
   """cos/sin tables of VGGT's 2D rotary embedding.
 
-  pos: [N, 2] integer (row y, col x) per token. Returns cos, sin: [N, head_dim] float32, laid out so that
+  pos: [..., N, 2] (row y, col x) per token (integers in VGGT; fractional positions are allowed, the
+  I-Perceive fusion uses them). Returns cos, sin: [..., N, head_dim] float32, laid out so that
   the first head_dim/2 channels rotate by y and the last head_dim/2 by x, each half rotate-half style
   (angles of the head_dim/4 frequencies repeated twice). Frequencies base^(-2j/(head_dim/2)), computed
   in float32 like VGGT (so the tables match its cached ones bit for bit).
   """
   half = head_dim // 2
   inv_freq = 1.0 / (base ** (torch.arange(0, half, 2, device=pos.device).float() / half))  # [half/2]
-  ang_y = pos[:, 0].float()[:, None] * inv_freq[None]  # [N, half/2]
-  ang_x = pos[:, 1].float()[:, None] * inv_freq[None]
+  ang_y = pos[..., 0].float()[..., None] * inv_freq  # [..., N, half/2]
+  ang_x = pos[..., 1].float()[..., None] * inv_freq
   ang = torch.cat([ang_y, ang_y, ang_x, ang_x], dim=-1)  # [N, head_dim]
   return ang.cos(), ang.sin()
 
 
 def apply_rope_2d(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-  """x: [B, heads, N, D]; cos, sin: [N, D] from `rope_2d_tables`. Rotate-half inside each D/2 half."""
+  """x: [B, heads, N, D]; cos, sin: [N, D] from `rope_2d_tables` (or anything broadcasting to x, e.g.
+  [B, 1, N, D] for per-sample positions). Rotate-half inside each D/2 half."""
   a, b, c, d = x.chunk(4, dim=-1)  # a,b: the y half; c,d: the x half
   rotated = torch.cat([-b, a, -d, c], dim=-1)
   return x * cos + rotated * sin
@@ -99,8 +101,10 @@ class Attention(nn.Module):
     self.k_norm = nn.LayerNorm(self.head_dim, eps=EPS) if qk_norm else None
     self.proj = nn.Linear(dim, dim)
 
-  def forward(self, x: torch.Tensor, rope: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
-    """x: [B, N, dim]; rope: (cos, sin) [N, head_dim] or None. Returns [B, N, dim]."""
+  def forward(self, x: torch.Tensor, rope: tuple[torch.Tensor, torch.Tensor] | None = None,
+              key_mask: torch.Tensor | None = None) -> torch.Tensor:
+    """x: [B, N, dim]; rope: (cos, sin) [N, head_dim] or None; key_mask: [B, N] bool (True = attend; masks
+    padded frames out of global attention) or None. Returns [B, N, dim]."""
     B, N, C = x.shape
     qkv = self.qkv(x).reshape(B, N, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
     q, k, v = qkv.unbind(0)  # [B, heads, N, head_dim]
@@ -108,7 +112,8 @@ class Attention(nn.Module):
       q, k = self.q_norm(q), self.k_norm(k)
     if rope is not None:  # after QK-norm, on q and k only
       q, k = apply_rope_2d(q, *rope), apply_rope_2d(k, *rope)
-    out = F.scaled_dot_product_attention(q, k, v)  # scale 1/sqrt(head_dim), no mask
+    mask = None if key_mask is None else key_mask[:, None, None, :].bool()
+    out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # scale 1/sqrt(head_dim)
     return self.proj(out.transpose(1, 2).reshape(B, N, C))
 
 
@@ -124,8 +129,9 @@ class Block(nn.Module):
     self.mlp = Mlp(dim, int(dim * mlp_ratio), dim)
     self.ls2 = LayerScale(dim, ls_init)
 
-  def forward(self, x: torch.Tensor, rope: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
-    x = x + self.ls1(self.attn(self.norm1(x), rope))
+  def forward(self, x: torch.Tensor, rope: tuple[torch.Tensor, torch.Tensor] | None = None,
+              key_mask: torch.Tensor | None = None) -> torch.Tensor:
+    x = x + self.ls1(self.attn(self.norm1(x), rope, key_mask))
     return x + self.ls2(self.mlp(self.norm2(x)))
 
 
@@ -231,35 +237,60 @@ class Aggregator(nn.Module):
     self.frame_blocks = blocks()
     self.global_blocks = blocks()
 
-  def forward(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
-    """images: [B, S, 3, H, W] in [0, 1] -> {layer: [B, S, P, 2C]} for cfg.kept_layers (ascending), where
-    P = 1 + num_register_tokens + h*w and channels are (frame-block output, global-block output)."""
-    cfg = self.cfg
+  def patch_tokens(self, images: torch.Tensor) -> torch.Tensor:
+    """images: [B, S, 3, H, W] in [0, 1] -> DINOv2 patch tokens [B, S, h*w, C]."""
     B, S, _, H, W = images.shape
-    h, w = H // cfg.patch_size, W // cfg.patch_size
     mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32, device=images.device).view(1, 1, 3, 1, 1)
     std = torch.tensor(IMAGENET_STD, dtype=torch.float32, device=images.device).view(1, 1, 3, 1, 1)
     x = ((images - mean) / std).reshape(B * S, 3, H, W)
     patches = self.patch_embed(x)  # [B*S, h*w, C]
-    special = [first_frame_slot(self.camera_token, B, S), first_frame_slot(self.register_token, B, S)]
-    tokens = torch.cat([*special, patches], dim=1)  # [B*S, P, C]
-    P, C = tokens.shape[1], tokens.shape[2]
+    return patches.reshape(B, S, *patches.shape[1:])
 
+  def special_tokens(self, B: int, S: int) -> torch.Tensor:
+    """Camera and register tokens [B, S, 1 + R, C]: slot 0 for frame 0, slot 1 for the others."""
+    special = torch.cat([first_frame_slot(self.camera_token, B, S), first_frame_slot(self.register_token, B, S)],
+                        dim=1)  # [B*S, 1 + R, C]
+    return special.reshape(B, S, *special.shape[1:])
+
+  def run_blocks(self, tokens: torch.Tensor, pos: torch.Tensor, frame_mask: torch.Tensor | None = None,
+                 between: Callable[[torch.Tensor, int], torch.Tensor] | None = None) -> dict[int, torch.Tensor]:
+    """The alternating blocks over tokens [B, S, P, C] with per-frame RoPE positions pos [P, 2].
+
+    frame_mask [B, S] bool (True = real frame) keeps padded frames' tokens out of global attention (as
+    keys; their own rows are computed and ignored). between(x [B, S, P, C], i) -> x runs after frame block
+    i, before global block i (the I-Perceive fusion hooks in here); the layer output's frame half is taken
+    after it. Returns {layer: [B, S, P, 2C]} for cfg.kept_layers, channels (frame out, global out).
+    """
+    cfg = self.cfg
+    B, S, P, C = tokens.shape
     # RoPE positions are per frame; global attention reuses them (no frame index).
-    pos = token_positions(h, w, cfg.patch_start_idx, device=images.device)  # [P, 2]
     head_dim = C // cfg.num_heads
     rope_frame = rope_2d_tables(pos, head_dim, cfg.rope_base)
     rope_global = tuple(t.repeat(S, 1) for t in rope_frame)  # [S*P, head_dim]
+    global_mask = None if frame_mask is None else frame_mask.bool().repeat_interleave(P, dim=1)  # [B, S*P]
 
     kept = set(cfg.kept_layers)
     out: dict[int, torch.Tensor] = {}
     for i in range(cfg.depth):
-      tokens = self.frame_blocks[i](tokens.reshape(B * S, P, C), rope_frame)
-      frame_out = tokens.reshape(B, S, P, C)
-      tokens = self.global_blocks[i](tokens.reshape(B, S * P, C), rope_global)
+      tokens = self.frame_blocks[i](tokens.reshape(B * S, P, C), rope_frame).reshape(B, S, P, C)
+      if between is not None:
+        tokens = between(tokens, i)
+      frame_out = tokens
+      tokens = self.global_blocks[i](tokens.reshape(B, S * P, C), rope_global, global_mask).reshape(B, S, P, C)
       if i in kept:
-        out[i] = torch.cat([frame_out, tokens.reshape(B, S, P, C)], dim=-1)
+        out[i] = torch.cat([frame_out, tokens], dim=-1)
     return out
+
+  def forward(self, images: torch.Tensor, frame_mask: torch.Tensor | None = None) -> dict[int, torch.Tensor]:
+    """images: [B, S, 3, H, W] in [0, 1] -> {layer: [B, S, P, 2C]} for cfg.kept_layers (ascending), where
+    P = 1 + num_register_tokens + h*w and channels are (frame-block output, global-block output).
+    frame_mask [B, S] (True = real frame) keeps padded frames out of global attention."""
+    cfg = self.cfg
+    B, S, _, H, W = images.shape
+    h, w = H // cfg.patch_size, W // cfg.patch_size
+    tokens = torch.cat([self.special_tokens(B, S), self.patch_tokens(images)], dim=2)  # [B, S, P, C]
+    pos = token_positions(h, w, cfg.patch_start_idx, device=images.device)  # [P, 2]
+    return self.run_blocks(tokens, pos, frame_mask)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -289,8 +320,9 @@ class CameraHead(nn.Module):
     self.adaln_norm = nn.LayerNorm(D, elementwise_affine=False, eps=DINO_EPS)
     self.pose_branch = Mlp(D, D // 2, POSE_DIM)
 
-  def forward(self, last_layer: torch.Tensor) -> list[torch.Tensor]:
-    """last_layer: [B, S, P, 2C] -> list of `iters` activated encodings [B, S, 9]."""
+  def forward(self, last_layer: torch.Tensor, frame_mask: torch.Tensor | None = None) -> list[torch.Tensor]:
+    """last_layer: [B, S, P, 2C] -> list of `iters` activated encodings [B, S, 9]. frame_mask [B, S] (True =
+    real frame) keeps padded frames out of the trunk's attention across frames."""
     tok = self.token_norm(last_layer[:, :, 0])  # [B, S, 2C]; never updated across iterations
     B, S, _ = tok.shape
     raw = None  # accumulated pre-activation encoding
@@ -303,7 +335,9 @@ class CameraHead(nn.Module):
         e = self.embed_pose(raw)
       shift, scale, gate = self.poseLN_modulation(e).chunk(3, dim=-1)
       y = gate * (self.adaln_norm(tok) * (1 + scale) + shift) + tok
-      delta = self.pose_branch(self.trunk_norm(self.trunk(y)))  # the trunk attends across the S frames
+      for blk in self.trunk:  # the trunk attends across the S frames
+        y = blk(y, None, frame_mask)
+      delta = self.pose_branch(self.trunk_norm(y))
       raw = delta if raw is None else raw + delta
       outs.append(activate_pose(raw))
     return outs
@@ -402,21 +436,27 @@ class DPTHead(nn.Module):
         nn.Conv2d(feats // 2, DPT_HEAD_HIDDEN, 3, padding=1), nn.ReLU(),
         nn.Conv2d(DPT_HEAD_HIDDEN, output_dim, 1))
 
-  def forward(self, inter: Mapping[int, torch.Tensor], H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """inter: {layer: [B, S, P, 2C]} -> (values [B, S, H, W, output_dim-1], conf [B, S, H, W])."""
+  def forward(self, inter: Mapping[int, torch.Tensor], H: int, W: int,
+              patch_start: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """inter: {layer: [B, S, P, 2C]} -> (values [B, S, H, W, output_dim-1], conf [B, S, H, W]).
+
+    patch_start: index of a frame's first patch token (default: after the camera and register tokens;
+    I-Perceive puts its semantic tokens in between)."""
     S = inter[self.layers[0]].shape[1]
+    start = self.patch_start if patch_start is None else patch_start
     if S <= DPT_FRAMES_CHUNK:
-      return self._forward_frames(inter, H, W, 0, S)
-    parts = [self._forward_frames(inter, H, W, s, min(s + DPT_FRAMES_CHUNK, S))
+      return self._forward_frames(inter, H, W, 0, S, start)
+    parts = [self._forward_frames(inter, H, W, s, min(s + DPT_FRAMES_CHUNK, S), start)
              for s in range(0, S, DPT_FRAMES_CHUNK)]
     return torch.cat([p[0] for p in parts], dim=1), torch.cat([p[1] for p in parts], dim=1)
 
-  def _forward_frames(self, inter: Mapping[int, torch.Tensor], H: int, W: int, s0: int, s1: int):
+  def _forward_frames(self, inter: Mapping[int, torch.Tensor], H: int, W: int, s0: int, s1: int,
+                      patch_start: int):
     h, w = H // self.patch_size, W // self.patch_size
     aspect = W / H
     feats = []
     for k, layer in enumerate(self.layers):
-      x = inter[layer][:, s0:s1, self.patch_start:]  # [B, s, h*w, 2C]
+      x = inter[layer][:, s0:s1, patch_start:]  # [B, s, h*w, 2C]
       B, s = x.shape[:2]
       x = self.norm(x.reshape(B * s, h * w, -1))
       x = x.permute(0, 2, 1).reshape(B * s, -1, h, w)
@@ -472,8 +512,10 @@ class VGGTReference(nn.Module):
         nn.init.trunc_normal_(m.weight, std=0.02)
         nn.init.zeros_(m.bias)
 
-  def forward(self, images: torch.Tensor) -> dict:
+  def forward(self, images: torch.Tensor, frame_mask: torch.Tensor | None = None) -> dict:
     """images: [B, S, 3, H, W] or [S, 3, H, W], RGB in [0, 1], H and W multiples of the patch size.
+    frame_mask: optional [B, S] bool, True for real frames; padded frames are kept out of the global
+    attention and the camera trunk, so they change no real frame's output.
 
     Returns a dict (keys present for the heads that exist):
       pose_enc [B, S, 9] (last iteration), pose_enc_list (camera_iters tensors [B, S, 9]),
@@ -482,12 +524,14 @@ class VGGTReference(nn.Module):
     """
     images = self._check_images(images)
     H, W = images.shape[-2:]
-    inter = self.aggregator(images)
+    if frame_mask is not None and frame_mask.ndim == 1:
+      frame_mask = frame_mask.unsqueeze(0)
+    inter = self.aggregator(images, frame_mask)
     out: dict = {"intermediates": inter}
     # VGGT runs its heads with CUDA autocast off (fp32 even under mixed precision).
     with torch.autocast("cuda", enabled=False):
       if self.camera_head is not None:
-        poses = self.camera_head(inter[self.cfg.depth - 1])
+        poses = self.camera_head(inter[self.cfg.depth - 1], frame_mask)
         out["pose_enc"], out["pose_enc_list"] = poses[-1], poses
       if self.depth_head is not None:
         out["depth"], out["depth_conf"] = self.depth_head(inter, H, W)
@@ -585,27 +629,31 @@ def load_strict(model: VGGTReference, sd: Mapping[str, torch.Tensor], assign: bo
 
 
 @torch.no_grad()
-def perturb_(model: VGGTReference, seed: int, layerscale: float = 0.3) -> VGGTReference:
+def perturb_(model: nn.Module, seed: int, layerscale: float = 0.3,
+             extra: Mapping[str, tuple[float, float]] | None = None) -> nn.Module:
   """Redraws every parameter, deterministically from `seed`, away from VGGT's init so that parity tests
   exercise every path (random-init parity is weak: LayerScale 0.01 and zero biases hide most of the
   network, specs/vggt.md section 8 item 10).
 
   LayerScale gammas layerscale +- 0.05; LayerNorm weights 1 +- 0.1 and biases +- 0.1; every bias N(0, 0.1);
   Linear/conv weights N(0, 1/fan_in) (variance preserving); aggregator camera/register tokens N(0, 1); DINO
-  cls/register/mask tokens, pos_embed and the empty pose token N(0, 0.25).
+  cls/register/mask tokens, pos_embed and the empty pose token N(0, 0.25). RMSNorm weights (none in VGGT)
+  like LayerNorm weights. `extra` adds rules for a larger model's own parameters: {parameter name: (mean,
+  std)}, looked up by the parameter's own name after the module-class rules.
   """
   g = torch.Generator().manual_seed(seed)
 
   def normal(p: torch.Tensor, std: float, mean: float = 0.0) -> None:
     p.copy_(torch.randn(p.shape, generator=g, dtype=torch.float32) * std + mean)
 
-  tokens = {"camera_token": 1.0, "register_token": 1.0, "cls_token": 0.5, "register_tokens": 0.5,
-            "mask_token": 0.5, "pos_embed": 0.5, "empty_pose_tokens": 0.5}
+  tokens = {"camera_token": (0.0, 1.0), "register_token": (0.0, 1.0), "cls_token": (0.0, 0.5),
+            "register_tokens": (0.0, 0.5), "mask_token": (0.0, 0.5), "pos_embed": (0.0, 0.5),
+            "empty_pose_tokens": (0.0, 0.5), **(extra or {})}
   for _, module in model.named_modules():
     for pname, p in module.named_parameters(recurse=False):
       if isinstance(module, LayerScale):
         normal(p, 0.05, layerscale)
-      elif isinstance(module, nn.LayerNorm):
+      elif isinstance(module, (nn.LayerNorm, nn.RMSNorm)):
         normal(p, 0.1, 1.0 if pname == "weight" else 0.0)
       elif isinstance(module, (nn.Linear, nn.Conv2d, nn.ConvTranspose2d)):
         if pname == "bias":
@@ -615,7 +663,8 @@ def perturb_(model: VGGTReference, seed: int, layerscale: float = 0.3) -> VGGTRe
           fan_in = p.shape[0] if isinstance(module, nn.ConvTranspose2d) else math.prod(p.shape[1:])
           normal(p, fan_in ** -0.5)
       elif pname in tokens:
-        normal(p, tokens[pname])
+        mean, std = tokens[pname]
+        normal(p, std, mean)
       else:
         raise AssertionError(f"perturb_ has no rule for parameter {pname} of {type(module).__name__}")
   return model

@@ -7,6 +7,8 @@ Pure Python (no jax, no torch) so that `convert/` and the configs can import it 
 from __future__ import annotations
 
 import dataclasses
+import typing
+from collections.abc import Mapping
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,3 +129,34 @@ class IPerceiveConfig:
                 vlm_head_dim=16)
     base.update(overrides)
     return cls(**base)
+
+
+def to_dict(cfg) -> dict:
+  """A config dataclass as plain values for JSON: nested configs become dicts, tuples stay sequences."""
+  if not dataclasses.is_dataclass(cfg) or isinstance(cfg, type):
+    raise TypeError(f"to_dict takes a config dataclass instance, got {type(cfg).__name__}")
+  return dataclasses.asdict(cfg)
+
+
+def from_dict(cls: type, data: Mapping):
+  """Inverse of `to_dict`: rebuilds `cls` (and nested configs) from plain values, lists back to tuples.
+
+  Fields absent from `data` take their defaults (files written before a field existed still load);
+  unknown fields are an error, so a typo or a file of another model does not pass silently.
+  """
+  if not isinstance(data, Mapping):
+    raise ValueError(f"{cls.__name__}: expected a mapping of fields, got {type(data).__name__}")
+  hints = typing.get_type_hints(cls)
+  names = {f.name for f in dataclasses.fields(cls)}
+  unknown = sorted(set(data) - names)
+  if unknown:
+    raise ValueError(f"{cls.__name__}: unknown field(s) {', '.join(unknown)}")
+  kwargs = {}
+  for name, value in data.items():
+    kind = hints[name]
+    if dataclasses.is_dataclass(kind):
+      value = from_dict(kind, value)
+    elif isinstance(value, list):
+      value = tuple(value)
+    kwargs[name] = value
+  return cls(**kwargs)

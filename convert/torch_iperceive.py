@@ -1,0 +1,428 @@
+"""PyTorch reference of the full I-Perceive model (the Flax `ipjax.model.iperceive.IPerceive`).
+
+Built on the VGGT reference (`convert/torch_vggt.py`): the aggregator, camera head and DPT heads are
+VGGT's modules with VGGT's key names, and the new parts carry the Flax model's names:
+
+  semantic_token [1, 2, 1, C]          slot 0: observed frames, slot 1: the target frame
+  target_camera_token [1, 1, 1, C], target_register_token [1, 1, R, C]
+  target_patch_token [1, 1, C], target_pos_embed [1, 1 + G*G, C]    (DINOv2 layout, cls slot unused)
+  fusion.{j}.{norm, q_proj, q_norm, proj}.*, fusion.{j}.gamma        (cross-attention fusion)
+  fusion.{j}.{proj.*, gamma}                                          (linear fusion ablation)
+  grounding_head.{norm, heatmap, vis_norm, visibility}.*, mask_head.{norm, proj}.*
+
+so an ipjax checkpoint exported by `python -m convert.to_torch` loads here with strict=True and runs.
+
+Inputs (torch tensors; the layout is torch's, channels first, which is the one difference from the
+Flax model's inputs):
+  images      [B, S, 3, H, W] float RGB in [0, 1], the observed frames (start first, then context)
+  frame_mask  [B, S] bool, True for real frames (frame 0 is always real); None = all real
+  kv          None (the geometric pathway alone) or a dict with the Flax model's keys and shapes:
+    image_k, image_v  [B, L, S, T_img, kv_heads, head_dim]   L = len(vlm_layers), in their order
+    image_valid       [B, S, T_img] bool
+    image_grid        [B, S, 2] int (VLM token grid h, w)  or  image_pos [B, S, T_img, 2] (patch-grid frame)
+    text_k, text_v    [B, L, T_txt, kv_heads, head_dim]
+    text_valid        [B, T_txt] bool
+Outputs: the Flax model's dict over the S + 1 frames (target last): pose_enc [B, S+1, 9], pose_enc_list,
+target_pose_enc [B, 9], depth [B, S+1, H, W, 1], depth_conf, world_points [B, S+1, H, W, 3],
+world_points_conf, grounding {heatmap [B, S+1, h, w], visibility [B, S+1], point [B, S+1, 2]},
+mask_logits [B, S+1, H, W], layers {layer: [B, S+1, P, 2C]}, frame_mask [B, S+1].
+
+Everything runs in float32, written from the architecture as the Flax docstrings state it (not by
+translating the Flax code line by line), so that the parity tests compare two implementations.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from convert.torch_vggt import (
+    EPS, VGGTReference, apply_rope_2d, interpolate_pos_embed, load_state_dict_file, perturb_, rope_2d_tables,
+    token_positions,
+)
+from ipjax.model.config import IPerceiveConfig, from_dict
+
+FUSION_NORM_EPS = 1e-5  # LayerNorm on the semantic tokens before the query projection
+QUERY_NORM_EPS = 1e-6  # per-head RMSNorm of the queries (as the VLM's own q_norm)
+TOKEN_INIT_STD = 0.02  # the new learned tokens (training from scratch only; loaded weights replace it)
+CONFIG_METADATA_KEY = "ipjax_config"  # safetensors __metadata__ entry holding the model config (JSON)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Geometry of the semantic tokens and of the VLM tokens, in the shared patch-grid frame.
+
+
+def semantic_grid(h: int, w: int, pool: int) -> tuple[int, int]:
+  """Semantic cells per side: one per pool x pool patches, the last row/column may be partial."""
+  return math.ceil(h / pool), math.ceil(w / pool)
+
+
+def semantic_cell_centres(h: int, w: int, pool: int) -> torch.Tensor:
+  """[hs*ws, 2] float32 (row, col) cell centres, in patch units with patch (i, j) at (i, j).
+
+  Cell (a, b) covers patches [a*pool, (a+1)*pool) x [b*pool, (b+1)*pool); its centre is the mean of
+  those patch coordinates for a full cell, i.e. a*pool + (pool-1)/2 (partial cells keep the full-cell
+  centre)."""
+  hs, ws = semantic_grid(h, w, pool)
+  rows = torch.arange(hs, dtype=torch.float64) * pool + (pool - 1) / 2
+  cols = torch.arange(ws, dtype=torch.float64) * pool + (pool - 1) / 2
+  grid = torch.stack(torch.meshgrid(rows, cols, indexing="ij"), dim=-1)
+  return grid.reshape(-1, 2).float()
+
+
+def patch_to_cell(h: int, w: int, pool: int) -> torch.Tensor:
+  """[h*w] int64: for each patch (row-major) the index of the semantic cell it lies in."""
+  _, ws = semantic_grid(h, w, pool)
+  rows = torch.arange(h) // pool
+  cols = torch.arange(w) // pool
+  return (rows[:, None] * ws + cols[None, :]).reshape(-1)
+
+
+def vlm_token_positions(grid: torch.Tensor, geo_hw: tuple[int, int], t_max: int) -> torch.Tensor:
+  """VLM image tokens in the patch-grid frame (the mapping of ipjax/vlm/image_policy.py, no crop).
+
+  grid [..., 2] int: each frame's VLM token grid (h, w). Token t sits at (r, c) = (t // w, t % w); its
+  centre ((r + 0.5) / h, (c + 0.5) / w) in normalised image coordinates maps to patch coordinates
+  (y * Hp - 0.5, x * Wp - 0.5). Returns [..., t_max, 2] float32; slots past h*w hold 0 (they are masked
+  by image_valid anyway).
+  """
+  grid = grid.long()
+  hv = grid[..., 0:1].clamp(min=1)
+  wv = grid[..., 1:2].clamp(min=1)
+  t = torch.arange(t_max, device=grid.device)
+  r, c = t // wv, t % wv
+  y = (r.float() + 0.5) / hv.float()
+  x = (c.float() + 0.5) / wv.float()
+  pos = torch.stack([y * float(geo_hw[0]) - 0.5, x * float(geo_hw[1]) - 0.5], dim=-1)
+  inside = (t < grid[..., 0:1] * grid[..., 1:2])[..., None]
+  return torch.where(inside, pos, torch.zeros((), dtype=pos.dtype))
+
+
+def rope_1d_tables(pos: torch.Tensor, head_dim: int, base: float) -> tuple[torch.Tensor, torch.Tensor]:
+  """cos, sin [..., T, head_dim] of a rotate-half 1D rotary embedding for positions pos [..., T]:
+  frequencies base^(-2j/head_dim), angles repeated twice (first half, second half)."""
+  inv_freq = 1.0 / (base ** (torch.arange(0, head_dim, 2, device=pos.device).float() / head_dim))
+  ang = pos.float()[..., None] * inv_freq
+  ang = torch.cat([ang, ang], dim=-1)
+  return ang.cos(), ang.sin()
+
+
+def apply_rope_1d(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+  """x [..., T, D] rotated by tables broadcasting to it: x cos + rotate_half(x) sin, rotate_half([a, b]) = [-b, a]."""
+  a, b = x.chunk(2, dim=-1)
+  return x * cos + torch.cat([-b, a], dim=-1) * sin
+
+
+def masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_valid: torch.Tensor) -> torch.Tensor:
+  """softmax(q k^T / sqrt(D)) v over [N, heads, T, D] with key_valid [N, T_k] (True = attend).
+
+  Written out (not SDPA) so that a row whose keys are all padding stays finite (uniform weights); the
+  caller zeroes such rows' update."""
+  scores = (q * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)  # [N, heads, T_q, T_k]
+  scores = scores.masked_fill(~key_valid[:, None, None, :], torch.finfo(scores.dtype).min)
+  return scores.softmax(dim=-1) @ v
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Fusion (paper eq. 2): s' = s + gamma * proj(attn(W_q s, K, V)).
+
+
+class CrossFusion(nn.Module):
+  """Semantic tokens cross-attend to one VLM layer's keys and values (used as given).
+
+  Queries: LayerNorm -> q_proj to query_heads x head_dim -> per-head RMSNorm (the VLM's own q_norm scale).
+  2D mode (observed frames): rotary on queries and keys from their patch-grid positions (base
+  rope_base_2d). 1D mode (target frame): rotary on the instruction keys only, positions 0, 1, ... (base
+  rope_base_1d). With more query heads than KV heads, query head i reads KV head i // (query/kv). The
+  update is gated per channel by gamma (zero at init) and is zero for a row with no valid key.
+  """
+
+  def __init__(self, dim: int, kv_heads: int, head_dim: int, query_heads: int, rope_base_2d: float,
+               rope_base_1d: float):
+    super().__init__()
+    self.kv_heads, self.head_dim, self.query_heads = kv_heads, head_dim, query_heads
+    self.rope_base_2d, self.rope_base_1d = rope_base_2d, rope_base_1d
+    self.norm = nn.LayerNorm(dim, eps=FUSION_NORM_EPS)
+    self.q_proj = nn.Linear(dim, query_heads * head_dim)
+    self.q_norm = nn.RMSNorm(head_dim, eps=QUERY_NORM_EPS)
+    self.proj = nn.Linear(query_heads * head_dim, dim)
+    self.gamma = nn.Parameter(torch.zeros(dim))
+
+  def forward(self, s: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_valid: torch.Tensor,
+              q_pos: torch.Tensor | None, k_pos: torch.Tensor) -> torch.Tensor:
+    """s [N, Q, C]; k, v [N, T, kv_heads, head_dim]; key_valid [N, T] bool.
+    2D: q_pos [Q, 2], k_pos [N, T, 2]. 1D (q_pos None): k_pos [N, T]. Returns s' [N, Q, C]."""
+    N, Q, _ = s.shape
+    q = self.q_norm(self.q_proj(self.norm(s)).reshape(N, Q, self.query_heads, self.head_dim))
+    q, k, v = q.transpose(1, 2), k.float().transpose(1, 2), v.float().transpose(1, 2)  # [N, heads, T, D]
+    if q_pos is not None:
+      q = apply_rope_2d(q, *rope_2d_tables(q_pos, self.head_dim, self.rope_base_2d))
+      cos, sin = rope_2d_tables(k_pos, self.head_dim, self.rope_base_2d)  # [N, T, D]
+      k = apply_rope_2d(k, cos[:, None], sin[:, None])
+    else:
+      cos, sin = rope_1d_tables(k_pos, self.head_dim, self.rope_base_1d)
+      k = apply_rope_1d(k, cos[:, None], sin[:, None])
+    groups = self.query_heads // self.kv_heads
+    k, v = k.repeat_interleave(groups, dim=1), v.repeat_interleave(groups, dim=1)
+    key_valid = key_valid.bool()
+    out = masked_attention(q, k, v, key_valid).transpose(1, 2).reshape(N, Q, -1)
+    update = self.proj(out) * self.gamma
+    return s + update * key_valid.any(dim=-1).to(update.dtype)[:, None, None]
+
+
+class LinearFusion(nn.Module):
+  """The paper's ablation: the mean over valid tokens of (K, V) concatenated per head, projected and gated."""
+
+  def __init__(self, dim: int, kv_heads: int, head_dim: int, **_):
+    super().__init__()
+    self.proj = nn.Linear(2 * kv_heads * head_dim, dim)
+    self.gamma = nn.Parameter(torch.zeros(dim))
+
+  def forward(self, s: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_valid: torch.Tensor,
+              q_pos=None, k_pos=None) -> torch.Tensor:
+    kv = torch.cat([k, v], dim=-1).flatten(2).float()  # [N, T, kv_heads * 2 * head_dim]
+    weight = key_valid.float()[..., None]
+    pooled = (kv * weight).sum(1) / weight.sum(1).clamp(min=1.0)
+    return s + (self.proj(pooled) * self.gamma)[:, None, :]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Semantic heads.
+
+
+def soft_argmax(logits: torch.Tensor, patch: int) -> torch.Tensor:
+  """logits [..., h, w] -> expected (x, y) pixel position of the patch centres under softmax(logits), [..., 2]."""
+  h, w = logits.shape[-2:]
+  probs = logits.flatten(-2).softmax(dim=-1).unflatten(-1, (h, w))
+  xs = (torch.arange(w, dtype=torch.float32) + 0.5) * patch
+  ys = (torch.arange(h, dtype=torch.float32) + 0.5) * patch
+  return torch.stack([(probs.sum(-2) * xs).sum(-1), (probs.sum(-1) * ys).sum(-1)], dim=-1)
+
+
+class GroundingHead(nn.Module):
+  """Per frame: heatmap logits on the patch grid from (patch, semantic) features, a visibility logit from
+  the camera token, and the soft-argmax point in input pixels. dim = the aggregator layer width (2C)."""
+
+  def __init__(self, dim: int, patch: int):
+    super().__init__()
+    self.patch = patch
+    self.norm = nn.LayerNorm(2 * dim, eps=EPS)
+    self.heatmap = nn.Linear(2 * dim, 1)
+    self.vis_norm = nn.LayerNorm(dim, eps=EPS)
+    self.visibility = nn.Linear(dim, 1)
+
+  def forward(self, grid_features: torch.Tensor, camera_token: torch.Tensor) -> dict[str, torch.Tensor]:
+    """grid_features [B, S, h, w, 2*dim]; camera_token [B, S, dim]."""
+    logits = self.heatmap(self.norm(grid_features))[..., 0]
+    vis = self.visibility(self.vis_norm(camera_token))[..., 0]
+    return {"heatmap": logits, "visibility": vis, "point": soft_argmax(logits, self.patch)}
+
+
+class MaskHead(nn.Module):
+  """Target-object mask logits [B, S, H, W]: each patch's features predict its patch x patch pixels
+  (channel a * patch + b is pixel row a, column b inside the patch)."""
+
+  def __init__(self, dim: int, patch: int):
+    super().__init__()
+    self.patch = patch
+    self.norm = nn.LayerNorm(2 * dim, eps=EPS)
+    self.proj = nn.Linear(2 * dim, patch * patch)
+
+  def forward(self, grid_features: torch.Tensor) -> torch.Tensor:
+    B, S, h, w, _ = grid_features.shape
+    p = self.patch
+    x = self.proj(self.norm(grid_features)).reshape(B, S, h, w, p, p)
+    return x.permute(0, 1, 2, 4, 3, 5).reshape(B, S, h * p, w * p)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The model.
+
+
+class IPerceiveReference(VGGTReference):
+  """I-Perceive: VGGT's network (inherited, `self.cfg` is its GeometryConfig) plus semantic tokens, the
+  latent target frame, the fusion layers and the semantic heads. `self.model_cfg` is the IPerceiveConfig."""
+
+  def __init__(self, cfg: IPerceiveConfig = IPerceiveConfig()):
+    super().__init__(cfg.geometry)
+    self.model_cfg = cfg
+    g = cfg.geometry
+    C = g.embed_dim
+    self.semantic_token = nn.Parameter(torch.zeros(1, 2, 1, C))
+    self.target_camera_token = nn.Parameter(torch.zeros(1, 1, 1, C))
+    self.target_register_token = nn.Parameter(torch.zeros(1, 1, g.num_register_tokens, C))
+    self.target_patch_token = nn.Parameter(torch.zeros(1, 1, C))
+    self.target_pos_embed = nn.Parameter(torch.zeros(1, 1 + g.patch_grid ** 2, C))
+    fusion_cls = CrossFusion if cfg.fusion == "cross_attention" else LinearFusion
+    self.fusion = nn.ModuleList([
+        fusion_cls(C, cfg.vlm_kv_heads, cfg.vlm_head_dim, query_heads=cfg.query_heads,
+                   rope_base_2d=cfg.fusion_rope_base_2d, rope_base_1d=cfg.fusion_rope_base_1d)
+        for _ in cfg.fusion_layers])
+    self.grounding_head = GroundingHead(2 * C, g.patch_size) if cfg.grounding_head else None
+    self.mask_head = MaskHead(2 * C, g.patch_size) if cfg.mask_head else None
+    with torch.no_grad():
+      for t in (self.semantic_token, self.target_camera_token, self.target_register_token,
+                self.target_patch_token, self.target_pos_embed):
+        nn.init.normal_(t, std=TOKEN_INIT_STD)
+
+  # ------------------------------------------------------------------------------------------------ tokens
+
+  def _tokens(self, images: torch.Tensor) -> torch.Tensor:
+    """[B, S+1, P, C]: observed frames [camera, registers, semantic, DINOv2 patches], then the target
+    frame [target camera, target registers, target semantic, learned patches]."""
+    g, pool = self.cfg, self.model_cfg.semantic_pool
+    B, S, _, H, W = images.shape
+    h, w = H // g.patch_size, W // g.patch_size
+    ns = math.prod(semantic_grid(h, w, pool))
+    C = g.embed_dim
+    agg = self.aggregator
+    observed = torch.cat([agg.special_tokens(B, S), self.semantic_token[:, :1].expand(B, S, ns, C),
+                          agg.patch_tokens(images)], dim=2)
+    pos_embed = interpolate_pos_embed(self.target_pos_embed, g.patch_grid, h, w, square_image=H == W)
+    target = torch.cat([self.target_camera_token[:, 0], self.target_register_token[:, 0],
+                        self.semantic_token[:, 1].expand(1, ns, C), self.target_patch_token + pos_embed[:, 1:]],
+                       dim=1)  # [1, P, C]
+    return torch.cat([observed, target[:, None].expand(B, 1, -1, -1)], dim=1)
+
+  def _positions(self, h: int, w: int) -> torch.Tensor:
+    """[P, 2] float RoPE positions of one frame: specials at 0, semantic cells and patches at their
+    patch-grid position + 1 (VGGT's convention)."""
+    g = self.cfg
+    specials = torch.zeros(g.patch_start_idx, 2)
+    semantic = semantic_cell_centres(h, w, self.model_cfg.semantic_pool) + 1
+    patches = token_positions(h, w, 0).float()  # already at (i + 1, j + 1)
+    return torch.cat([specials, semantic, patches], dim=0)
+
+  # ------------------------------------------------------------------------------------------------ fusion
+
+  def _fusion_hook(self, kv: Mapping[str, torch.Tensor], S: int, h: int, w: int):
+    cfg, g = self.model_cfg, self.cfg
+    ns = math.prod(semantic_grid(h, w, cfg.semantic_pool))
+    s0, s1 = g.patch_start_idx, g.patch_start_idx + ns
+    B, _, _, T_img, kvh, hd = kv["image_k"].shape
+    T_txt = kv["text_k"].shape[2]
+    q_pos = semantic_cell_centres(h, w, cfg.semantic_pool)  # [ns, 2], no +1: keys use the same frame
+    if "image_pos" in kv:
+      img_pos = kv["image_pos"].float()
+    else:
+      img_pos = vlm_token_positions(kv["image_grid"], (h, w), T_img)
+    img_pos = img_pos.reshape(B * S, T_img, 2)
+    img_valid = kv["image_valid"].bool().reshape(B * S, T_img)
+    txt_pos = torch.arange(T_txt, dtype=torch.float32).expand(B, T_txt)
+    slot = {layer: j for j, layer in enumerate(cfg.fusion_layers)}
+
+    def between(x: torch.Tensor, i: int) -> torch.Tensor:
+      if i not in slot:
+        return x
+      j = slot[i]
+      fuse = self.fusion[j]
+      obs = fuse(x[:, :S, s0:s1].reshape(B * S, ns, -1),
+                 kv["image_k"][:, j].reshape(B * S, T_img, kvh, hd), kv["image_v"][:, j].reshape(B * S, T_img, kvh, hd),
+                 img_valid, q_pos, img_pos).reshape(B, S, ns, -1)
+      tgt = fuse(x[:, S, s0:s1], kv["text_k"][:, j], kv["text_v"][:, j], kv["text_valid"].bool(), None, txt_pos)
+      semantic = torch.cat([obs, tgt[:, None]], dim=1)
+      return torch.cat([x[:, :, :s0], semantic, x[:, :, s1:]], dim=2)
+
+    return between
+
+  # ------------------------------------------------------------------------------------------------ forward
+
+  def forward(self, images: torch.Tensor, frame_mask: torch.Tensor | None = None,
+              kv: Mapping[str, torch.Tensor] | None = None) -> dict:
+    cfg, g = self.model_cfg, self.cfg
+    images = self._check_images(images)
+    B, S, _, H, W = images.shape
+    h, w = H // g.patch_size, W // g.patch_size
+    frame_mask = torch.ones(B, S, dtype=torch.bool) if frame_mask is None else torch.as_tensor(frame_mask).bool()
+    if frame_mask.shape != (B, S):
+      raise ValueError(f"frame_mask must be [B, S] = [{B}, {S}], got shape {tuple(frame_mask.shape)}")
+    full_mask = torch.cat([frame_mask, torch.ones(B, 1, dtype=torch.bool)], dim=1)  # [B, S+1]
+    between = None
+    if kv is not None and len(self.fusion):
+      kv = {k: torch.as_tensor(v) for k, v in kv.items()}
+      between = self._fusion_hook(kv, S, h, w)
+    layers = self.aggregator.run_blocks(self._tokens(images), self._positions(h, w), full_mask, between)
+
+    out: dict = {"layers": layers, "frame_mask": full_mask}
+    ns = math.prod(semantic_grid(h, w, cfg.semantic_pool))
+    patch_start = g.patch_start_idx + ns
+    if self.camera_head is not None:
+      poses = self.camera_head(layers[g.depth - 1], full_mask)
+      out.update(pose_enc_list=poses, pose_enc=poses[-1], target_pose_enc=poses[-1][:, -1])
+    if self.depth_head is not None:
+      out["depth"], out["depth_conf"] = self.depth_head(layers, H, W, patch_start)
+    if self.point_head is not None:
+      out["world_points"], out["world_points_conf"] = self.point_head(layers, H, W, patch_start)
+    if self.grounding_head is not None or self.mask_head is not None:
+      last = layers[g.depth - 1]
+      semantic = last[:, :, g.patch_start_idx:patch_start][:, :, patch_to_cell(h, w, cfg.semantic_pool)]
+      grid = torch.cat([last[:, :, patch_start:], semantic], dim=-1).reshape(B, S + 1, h, w, -1)
+      if self.grounding_head is not None:
+        out["grounding"] = self.grounding_head(grid, last[:, :, 0])
+      if self.mask_head is not None:
+        out["mask_logits"] = self.mask_head(grid)
+    return out
+
+  # ------------------------------------------------------------------------------------------------ files
+
+  @classmethod
+  def from_file(cls, path: str | Path, cfg: IPerceiveConfig | None = None) -> "IPerceiveReference":
+    """Loads a safetensors file written by `python -m convert.to_torch` strictly (bf16 files are read as
+    float32). The config comes from the file's metadata unless given."""
+    if cfg is None:
+      cfg = config_from_safetensors(path)
+    sd = load_state_dict_file(path)
+    with torch.device("meta"):
+      model = cls(cfg)
+    load_strict_iperceive(model, sd, assign=True)
+    return model.eval()
+
+
+def config_from_safetensors(path: str | Path) -> IPerceiveConfig:
+  """The IPerceiveConfig stored in a safetensors file's `__metadata__` by convert.to_torch."""
+  from safetensors import safe_open
+  if not Path(path).is_file():
+    raise FileNotFoundError(f"no checkpoint file at {path}")
+  with safe_open(str(path), framework="numpy") as f:
+    meta = f.metadata() or {}
+  if CONFIG_METADATA_KEY not in meta:
+    raise ValueError(f"{path} has no '{CONFIG_METADATA_KEY}' metadata entry; pass the config explicitly")
+  return from_dict(IPerceiveConfig, json.loads(meta[CONFIG_METADATA_KEY]))
+
+
+def load_strict_iperceive(model: IPerceiveReference, sd: Mapping[str, torch.Tensor], assign: bool = False) -> None:
+  """load_state_dict(strict=True); on a mismatch a ValueError lists missing, unexpected and mis-shaped keys."""
+  expected = model.state_dict()
+  missing = sorted(set(expected) - set(sd))
+  unexpected = sorted(set(sd) - set(expected))
+  misshaped = sorted(f"{k}: file {tuple(sd[k].shape)} vs model {tuple(expected[k].shape)}"
+                     for k in set(sd) & set(expected) if sd[k].shape != expected[k].shape)
+  if missing or unexpected or misshaped:
+    def show(xs):
+      return ", ".join(xs[:10]) + (f", ... ({len(xs)} in all)" if len(xs) > 10 else "") if xs else "none"
+    raise ValueError(f"state_dict does not match IPerceiveReference: missing: {show(missing)}; "
+                     f"unexpected: {show(unexpected)}; mis-shaped: {show(misshaped)}")
+  model.load_state_dict(sd, strict=True, assign=assign)
+
+
+# Perturbation rules for the parameters VGGT does not have ({name: (mean, std)}); module-class rules
+# (Linear, LayerNorm, RMSNorm) come from torch_vggt.perturb_. The fusion gates get both signs so the
+# fusion clearly moves every output.
+PERTURB_EXTRA = {"semantic_token": (0.0, 1.0), "target_camera_token": (0.0, 1.0),
+                 "target_register_token": (0.0, 1.0), "target_patch_token": (0.0, 1.0),
+                 "target_pos_embed": (0.0, 0.5), "gamma": (0.0, 0.5)}
+
+
+def perturbed_state_dict(cfg: IPerceiveConfig, seed: int, layerscale: float = 0.3) -> dict[str, torch.Tensor]:
+  """State dict of an IPerceiveReference(cfg) with every weight (fusion gates included, non-zero) drawn
+  from `seed` by torch_vggt.perturb_ with the PERTURB_EXTRA rules (float32, CPU)."""
+  with torch.device("meta"):
+    model = IPerceiveReference(cfg)
+  model = perturb_(model.to_empty(device="cpu"), seed, layerscale, extra=PERTURB_EXTRA)
+  return {k: v.detach().clone() for k, v in model.state_dict().items()}
