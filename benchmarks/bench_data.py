@@ -7,8 +7,9 @@ Part 1: `ipjax.data.synthetic.generate_scene` in this process with BLAS/OpenMP t
 the time of one full render (RGB, depth, masks) of a frame.
 
 Part 2: a 128x96 synthetic dataset (written to a temporary directory), read by `make_loader` at the
-tiny training config (images 112x84, batch 2, 6 observed slots, augmentation on, KV loaded with the
-tiny model's sizes) with 0 and 2 worker processes, and at full size (518x392, batch 8, KV of
+tiny training config (`configs/pretrain.py:tiny`'s data fields: images 112x84, batch 4, 3 observed
+slots with extra context frames subsampled, 16 image and 256 text KV tokens; augmentation on, KV of
+the tiny model's sizes) with 0 and 2 worker processes, and at full size (518x392, batch 8, KV of
 Qwen3-VL-4B's size: 4 layers x 8 heads x 128, 192 image tokens per frame) with 2 workers:
 batches/s after the first batch (worker start-up excluded). For the ratio the issue asks for, the
 same tiny-config batch goes through a jitted forward+backward of `IPerceive.tiny()` with a plain pose
@@ -143,9 +144,10 @@ def main() -> None:
     data = os.path.join(tmp, "data")
     write_dataset(data, 6)
     tiny_kv, full_kv = os.path.join(tmp, "kv_tiny"), os.path.join(tmp, "kv_full")
-    write_kv(data, tiny_kv, (8, 35), 2, 16, (6, 8), 24)
-    tiny = DataConfig(sources=(Source(data, kv=tiny_kv),), batch_size=2, image_width=112, load_kv=True,
-                      kv_layers=(8, 35), max_image_tokens=48, max_text_tokens=32, num_workers=0)
+    write_kv(data, tiny_kv, (8, 35), 2, 16, (4, 4), 24)
+    tiny = DataConfig(sources=(Source(data, kv=tiny_kv),), batch_size=4, image_width=112, max_frames=3,
+                      extra_frames="subsample", load_kv=True, kv_layers=(8, 35), max_image_tokens=16,
+                      max_text_tokens=256, num_workers=0)
     row, first = bench_loader("tiny config", tiny, a.batches)
     loaders.append(row)
     loaders.append(bench_loader("tiny config", DataConfig(**{**tiny.__dict__, "num_workers": 2}), a.batches)[0])

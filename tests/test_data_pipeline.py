@@ -326,6 +326,31 @@ def test_bad_record_raises_or_is_skipped(data_dir, tmp_path, how):
   assert victim not in ids and sum(int(b["skipped"].sum()) for b in batches) == 1
 
 
+def test_extra_frames_subsample(data_dir, tmp_path):
+  kv_dir = str(tmp_path / "kv")
+  kvs = write_kv(data_dir, kv_dir)
+  common = dict(sources=(Source(data_dir, kv=kv_dir),), load_kv=True, max_image_tokens=8, max_text_tokens=10,
+                shuffle=False, repeat=False, augment=False, batch_size=4)
+  with make_loader(cfg(data_dir, **common), "train") as full, \
+       make_loader(cfg(data_dir, **common, max_frames=3, extra_frames="subsample"), "train") as small:
+    for big, little in zip(full, small):
+      assert little["images"].shape[1] == 3 and little["pose_enc"].shape[1] == 4
+      for b in range(4):
+        n = int(big["num_observed"][b])
+        keep = [0] + (list(np.unique(np.round(np.linspace(1, n - 1, 2)).astype(int))) if n > 3 else
+                      list(range(1, n)))
+        assert int(little["num_observed"][b]) == len(keep)
+        np.testing.assert_array_equal(little["images"][b, :len(keep)], big["images"][b, keep])
+        np.testing.assert_array_equal(little["target_image"][b], big["target_image"][b])
+        kv = kvs[big["sample_id"][b]]
+        np.testing.assert_array_equal(little["kv_image_k"][b, :, :len(keep), :6].view(np.uint16),
+                                      kv.image_k[:, keep].view(np.uint16))
+  # Training picks random context frames, still in order, still with the start first.
+  with make_loader(cfg(data_dir, max_frames=2, extra_frames="subsample"), "train", seed=0) as loader:
+    batch = next(loader)
+  assert batch["num_observed"].max() <= 2 and batch["frame_mask"][:, 0].all()
+
+
 def test_bad_configs(data_dir, tmp_path):
   with pytest.raises(SampleError, match="max_frames = 1"):
     with make_loader(cfg(data_dir, max_frames=1, shuffle=False), "train") as loader:

@@ -75,7 +75,9 @@ H x W the resized size; padded observed frames sit after the valid ones and are 
 
 Bad data: a sample that fails to decode or validate raises `SampleError` naming the sample and
 field (on_error="raise", the default), or is replaced by the next good sample of the stream and
-counted in `skipped` (on_error="skip"), with a warning naming it.
+counted in `skipped` (on_error="skip"), with a warning naming it. A sample with more observed frames
+than `max_frames` is an error too, unless extra_frames="subsample" (the start and a subset of the
+context frames are kept, with their KV).
 """
 
 from __future__ import annotations
@@ -136,6 +138,10 @@ class DataConfig:
   max_text_tokens: int = 64
   on_error: str = "raise"  # or "skip"
   max_skips: int = 16  # per slot, before giving up
+  # A sample with more observed frames than max_frames: "error", or "subsample" its context frames
+  # (random ones in order when training, evenly spaced otherwise; the KV frames follow, an approximation
+  # since the VLM saw all of them).
+  extra_frames: str = "error"
 
   def __post_init__(self):
     if not self.sources:
@@ -148,6 +154,8 @@ class DataConfig:
       raise ValueError(f"max_height {self.max_height} is not a multiple of patch_size {self.patch_size}")
     if self.on_error not in ("raise", "skip"):
       raise ValueError(f"on_error must be 'raise' or 'skip', got {self.on_error!r}")
+    if self.extra_frames not in ("error", "subsample"):
+      raise ValueError(f"extra_frames must be 'error' or 'subsample', got {self.extra_frames!r}")
     if self.image_dtype not in ("uint8", "float32"):
       raise ValueError(f"image_dtype must be 'uint8' or 'float32', got {self.image_dtype!r}")
     if self.load_kv and any(s.kv is None for s in self.sources):
@@ -264,12 +272,15 @@ def prepare(sample: Sample, cfg: DataConfig, rng: np.random.Generator, train: bo
   """One sample -> the per-example arrays of the batch (module docstring), without the batch axis."""
   sid = sample.sample_id
   S, T = cfg.max_frames, cfg.max_frames + 1
+  augment = train and cfg.augment
+  if sample.num_observed > S:
+    if cfg.extra_frames == "error":
+      raise SampleError(sid, "images", f"{sample.num_observed} observed frames, but the loader has max_frames = {S}"
+                                       " (set extra_frames='subsample' to drop context frames)")
+    sample, kv = _subsample_frames(sample, kv, S, rng if augment else None)
   n_obs = sample.num_observed
-  if n_obs > S:
-    raise SampleError(sid, "images", f"{n_obs} observed frames, but the loader has max_frames = {S}")
   h, w = sample.frame_size
   out_h, out_w = resize_rule(h, w, cfg.image_width, cfg.patch_size, cfg.max_height)
-  augment = train and cfg.augment
   zoom = float(rng.uniform(*cfg.crop_scale)) if augment else 1.0
   y0, x0, y1, x1 = source_window(h, w, (out_h, out_w), zoom)
   sx, sy = out_w / (x1 - x0), out_h / (y1 - y0)
@@ -367,6 +378,27 @@ def prepare(sample: Sample, cfg: DataConfig, rng: np.random.Generator, train: bo
   if cfg.load_kv:
     ex.update(_pad_kv(sid, kv, n_obs, cfg))
   return ex
+
+
+def _subsample_frames(sample: Sample, kv: SampleKV | None, max_observed: int, rng: np.random.Generator | None
+                      ) -> tuple[Sample, SampleKV | None]:
+  """Keeps the start frame, max_observed - 1 of the context frames (in order) and the target."""
+  n_ctx = sample.num_context
+  keep = max_observed - 1
+  if rng is not None:
+    ctx = np.sort(rng.choice(n_ctx, size=keep, replace=False)) + 1
+  else:
+    ctx = np.unique(np.round(np.linspace(1, n_ctx, keep)).astype(int)) if keep else np.zeros(0, int)
+  obs = np.concatenate([[0], ctx]).astype(int)
+  frames = np.concatenate([obs, [sample.num_frames - 1]])
+  pick = lambda a: None if a is None else a[frames]  # noqa: E731
+  sample = dataclasses.replace(sample, images=sample.images[frames], cam_to_world=sample.cam_to_world[frames],
+                               intrinsics=sample.intrinsics[frames], depth=pick(sample.depth),
+                               semantic=pick(sample.semantic), instance=pick(sample.instance))
+  if kv is not None and kv.num_frames > len(obs):
+    kv = SampleKV(layers=kv.layers, image_k=kv.image_k[:, obs], image_v=kv.image_v[:, obs],
+                  image_grid=kv.image_grid[obs], text_k=kv.text_k, text_v=kv.text_v)
+  return sample, kv
 
 
 def _scene_scale(depth: np.ndarray, ext: np.ndarray, k: np.ndarray, max_points: int = 40000) -> float:
