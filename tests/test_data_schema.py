@@ -103,3 +103,14 @@ def test_box_corners():
   rot[6:] = [0, 0, s, s]
   c = box_corners(rot)
   np.testing.assert_allclose(c.max(0) - c.min(0), [2.0, 1.0, 0.5], atol=1e-12)
+
+
+def test_errors_survive_pickling():
+  # Worker processes send errors to the main process by pickling them.
+  import pickle
+  e = pickle.loads(pickle.dumps(SampleError("s-1", "depth", "negative depth")))
+  assert (e.sample_id, e.field, e.message) == ("s-1", "depth", "negative depth")
+  assert str(e) == "sample 's-1': field 'depth': negative depth"
+  from ipjax.data.kv_store import KVError
+  k = pickle.loads(pickle.dumps(KVError("s-2", "no KV entry")))
+  assert k.sample_id == "s-2" and str(k) == "sample 's-2': field 'kv': no KV entry"

@@ -145,3 +145,7 @@ def test_cli_bad_arguments(tmp_path):
   assert r.stderr.strip().count("\n") == 0 and "must be positive" in r.stderr
   r = run_cli("--out", str(tmp_path), "--scenes", "2", "--width", "4")
   assert r.returncode == 2 and "too small" in r.stderr and "Traceback" not in r.stderr
+  blocker = tmp_path / "file"
+  blocker.write_text("x")
+  r = run_cli("--out", str(blocker / "sub"), "--scenes", "1", "--workers", "1")
+  assert r.returncode == 1 and r.stderr.startswith("error:") and "Traceback" not in r.stderr

@@ -32,6 +32,9 @@ class CorruptRecord(ValueError):
     super().__init__(message)
     self.meta = meta
 
+  def __reduce__(self):
+    return type(self), (self.args[0], self.meta)
+
 
 def pack(magic: bytes, meta: dict[str, Any], blobs: dict[str, bytes]) -> bytes:
   """Serialises `meta` (JSON-able) and `blobs` into one record starting with the 4-byte `magic`."""

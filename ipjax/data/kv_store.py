@@ -44,6 +44,10 @@ class KVError(KeyError):
   def __init__(self, sample_id: str, message: str):
     super().__init__(f"sample {sample_id!r}: field 'kv': {message}")
     self.sample_id = sample_id
+    self.message = message
+
+  def __reduce__(self):  # so the error survives the trip from a worker process
+    return type(self), (self.sample_id, self.message)
 
   def __str__(self):  # KeyError would quote the message
     return self.args[0]

@@ -44,6 +44,9 @@ class SampleError(ValueError):
     self.field = field
     self.message = message
 
+  def __reduce__(self):  # so the error survives the trip from a worker process
+    return type(self), (self.sample_id, self.field, self.message)
+
 
 @dataclasses.dataclass
 class Sample:

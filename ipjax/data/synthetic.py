@@ -379,9 +379,18 @@ def main(argv=None) -> int:
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
+
+  try:
+    os.makedirs(a.out, exist_ok=True)
+    return _generate(a, cfg)
+  except OSError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 1
+
+
+def _generate(a: argparse.Namespace, cfg: SynthConfig) -> int:
   from tqdm import tqdm
 
-  os.makedirs(a.out, exist_ok=True)
   by_split: dict[str, list[int]] = {}
   for i in range(a.scenes):
     by_split.setdefault(split_of(i, a.scenes, a.val_frac, a.test_frac), []).append(i)
