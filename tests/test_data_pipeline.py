@@ -191,6 +191,16 @@ def test_host_slices_cover_the_split_once(data_dir):
   assert seen[0] | seen[1] == set(records.open_split(data_dir, "train")._ids)
 
 
+def test_training_host_slices_are_disjoint(data_dir):
+  # Two hosts of one run read alternate elements of the same shuffled stream: the first epoch's 12
+  # samples split 6 / 6 between them.
+  ids = []
+  for host in range(2):
+    with make_loader(cfg(data_dir), "train", host, 2, seed=9) as loader:
+      ids.append([i for b in take(loader, 2) for i in b["sample_id"]])
+  assert not set(ids[0]) & set(ids[1]) and len(set(ids[0]) | set(ids[1])) == 12
+
+
 def test_mixture_weights(data_dir, tmp_path):
   c = cfg(data_dir, sources=(Source(data_dir, 3.0), Source(data_dir, 1.0)), batch_size=4)
   with make_loader(c, "train", seed=0) as loader:
