@@ -1,0 +1,229 @@
+"""The Flax I-Perceive model and its losses against the PyTorch reference (convert/torch_iperceive.py,
+convert/torch_losses.py): float32, highest matmul precision, perturbed weights with non-zero fusion gates.
+
+Cases: 1 observed frame; 3 observed frames in a batch whose second sample has a padded frame; GQA with
+pooled semantic tokens on a grid the pool does not divide; the linear-fusion ablation. Every case has
+padded KV tokens (image tokens past the VLM grid, instruction tokens past the text length), and the
+VLM grids differ between frames, so the 2D positions of the image keys are exercised too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import torch
+
+from convert import torch_losses as TL
+from convert.iperceive import key_maps
+from convert.mapping import torch_to_flax
+from convert.torch_iperceive import IPerceiveReference, perturbed_state_dict
+from ipjax import losses as L
+from ipjax.model.config import IPerceiveConfig
+from ipjax.model.init import from_params
+from ipjax.model.iperceive import IPerceive
+from tests.parity_utils import random_images, rel_l2
+
+TOL = 1e-5
+FORWARD = jax.jit(lambda m, x, f, kv: m(x, f, kv))
+
+
+@dataclasses.dataclass(frozen=True)
+class Case:
+  name: str
+  cfg: IPerceiveConfig
+  hw: tuple[int, int]
+  frames: tuple[tuple[bool, ...], ...]  # [B][S] real frames
+  grids: tuple[tuple[tuple[int, int], ...], ...]  # [B][S] VLM token grid (0, 0) = no image tokens
+  text_lens: tuple[int, ...]  # [B]
+  t_img: int = 14
+  t_txt: int = 7
+
+
+TINY = IPerceiveConfig.tiny()
+GQA = IPerceiveConfig.tiny(fusion_query_heads=4, semantic_pool=2)
+LINEAR = IPerceiveConfig.tiny(fusion="linear")
+CASES = {
+    "one_frame": Case("one_frame", TINY, (84, 112), ((True,),), (((3, 4),),), (5,)),
+    "three_frames_padded": Case("three_frames_padded", TINY, (84, 112), ((True, True, True), (True, True, False)),
+                                (((3, 4), (3, 4), (2, 5)), ((3, 4), (2, 5), (0, 0))), (7, 4)),
+    "gqa_pool2": Case("gqa_pool2", GQA, (70, 112), ((True, True), (True, False)),
+                      (((3, 4), (2, 5)), ((3, 3), (0, 0))), (6, 3)),
+    "linear": Case("linear", LINEAR, (84, 112), ((True, True), (True, False)),
+                   (((3, 4), (2, 5)), ((3, 4), (0, 0))), (7, 2)),
+}
+
+
+def make_inputs(case: Case, seed: int) -> tuple[np.ndarray, np.ndarray, dict]:
+  """images [B, S, H, W, 3], frame_mask [B, S], KV in the model's layout (numpy, float32)."""
+  cfg = case.cfg
+  b, s = len(case.frames), len(case.frames[0])
+  rng = np.random.default_rng(seed)
+  n_layers, kvh, hd = len(cfg.vlm_layers), cfg.vlm_kv_heads, cfg.vlm_head_dim
+  grids = np.asarray(case.grids, np.int32)  # [B, S, 2]
+  normal = lambda *shape: rng.normal(size=shape).astype(np.float32)
+  kv = {
+      "image_k": normal(b, n_layers, s, case.t_img, kvh, hd), "image_v": normal(b, n_layers, s, case.t_img, kvh, hd),
+      "image_valid": np.arange(case.t_img) < (grids[..., 0] * grids[..., 1])[..., None],
+      "image_grid": grids,
+      "text_k": normal(b, n_layers, case.t_txt, kvh, hd), "text_v": normal(b, n_layers, case.t_txt, kvh, hd),
+      "text_valid": np.arange(case.t_txt) < np.asarray(case.text_lens)[:, None],
+  }
+  assert not kv["image_valid"].all() and not kv["text_valid"].all()  # padded KV tokens in every case
+  return random_images(seed, b, s, *case.hw), np.asarray(case.frames, bool), kv
+
+
+def torch_inputs(images, mask, kv):
+  return (torch.from_numpy(images).permute(0, 1, 4, 2, 3), torch.from_numpy(mask),
+          {k: torch.from_numpy(np.asarray(v)) for k, v in kv.items()})
+
+
+def flat_outputs(out: dict) -> dict[str, np.ndarray]:
+  """Every head output by name (numpy), plus the target frame's slice of each per-frame output."""
+  g = out["grounding"]
+  flat = {"pose_enc": out["pose_enc"], "depth": out["depth"], "depth_conf": out["depth_conf"],
+          "world_points": out["world_points"], "world_points_conf": out["world_points_conf"],
+          "heatmap": g["heatmap"], "visibility": g["visibility"], "point": g["point"], "mask_logits": out["mask_logits"]}
+  flat = {k: np.asarray(v) for k, v in flat.items()}
+  # (Not for visibility and point: two numbers per sample, where a logit near 0 makes relative error meaningless.)
+  flat.update({f"target_{k}": v[:, -1] for k, v in list(flat.items()) if k not in ("visibility", "point")})
+  flat["target_pose_enc_output"] = np.asarray(out["target_pose_enc"])
+  flat.update({f"pose_iter{i}": np.asarray(p) for i, p in enumerate(out["pose_enc_list"])})
+  flat.update({f"layer{i}": np.asarray(v) for i, v in out["layers"].items()})
+  return flat
+
+
+_PAIRS: dict = {}
+
+
+def pair(cfg: IPerceiveConfig) -> tuple[IPerceiveReference, IPerceive]:
+  """The reference and the ipjax model on the same perturbed weights (built once per config)."""
+  if cfg not in _PAIRS:
+    sd = perturbed_state_dict(cfg, seed=0)
+    ref = IPerceiveReference(cfg).eval()
+    ref.load_state_dict(sd, strict=True)
+    maps, abstract = key_maps(cfg)
+    params = torch_to_flax(maps, lambda k: sd[k].numpy(), abstract)
+    _PAIRS[cfg] = (ref, from_params(lambda r: IPerceive(cfg, rngs=r), params))
+  return _PAIRS[cfg]
+
+
+@pytest.fixture(scope="module")
+def results() -> dict:
+  """{case name: (inputs, ipjax outputs, torch outputs)}, computed on first use."""
+  cache: dict = {}
+
+  def get(name: str):
+    if name not in cache:
+      case = CASES[name]
+      ref, model = pair(case.cfg)
+      inputs = make_inputs(case, seed=len(name))
+      with torch.no_grad():
+        want = ref(*torch_inputs(*inputs))
+      got = FORWARD(model, *inputs)
+      cache[name] = (inputs, flat_outputs(got), flat_outputs({k: v for k, v in want.items()}), want)
+    return cache[name]
+
+  return get
+
+
+@pytest.mark.slow  # one XLA compile of the tiny model per case (~20-30 s on a loaded 2-core CPU)
+@pytest.mark.parametrize("name", list(CASES))
+def test_outputs_match_reference(results, name):
+  (_, mask, _), got, want, _ = results(name)
+  errors = {k: rel_l2(got[k], want[k]) for k in want}
+  assert max(errors.values()) <= TOL, {k: f"{v:.1e}" for k, v in errors.items() if v > TOL}
+  # The check means something: the outputs vary across frames and samples, the fusion gates are on.
+  assert np.std(want["target_pose_enc"]) > 1e-2 and np.std(want["mask_logits"]) > 1e-2
+
+
+@pytest.mark.slow
+def test_reference_fusion_and_padding_behave(results):
+  """On the reference alone (cheap): the fused KV moves the target pose, and removing the padded frame and
+  the padded KV tokens of sample 1 changes none of its valid outputs."""
+  case = CASES["three_frames_padded"]
+  ref, _ = pair(case.cfg)
+  (images, mask, kv), _, _, want = results(case.name)
+  with torch.no_grad():
+    plain = ref(*torch_inputs(images, mask, kv)[:2])
+  assert rel_l2(plain["target_pose_enc"], want["target_pose_enc"]) > 1e-2
+  n_img = int(kv["image_valid"][1].sum(-1).max())
+  n_txt = case.text_lens[1]
+  trimmed = {"image_k": kv["image_k"][1:, :, :2, :n_img], "image_v": kv["image_v"][1:, :, :2, :n_img],
+             "image_valid": kv["image_valid"][1:, :2, :n_img], "image_grid": kv["image_grid"][1:, :2],
+             "text_k": kv["text_k"][1:, :, :n_txt], "text_v": kv["text_v"][1:, :, :n_txt],
+             "text_valid": kv["text_valid"][1:, :n_txt]}
+  with torch.no_grad():
+    alone = ref(*torch_inputs(np.ascontiguousarray(images[1:, :2]), mask[1:, :2], trimmed))
+  keep = [0, 1, -1]  # the two real frames and the target
+  for k in ("pose_enc", "depth", "world_points_conf", "mask_logits"):
+    assert rel_l2(alone[k][0], want[k][1][keep]) <= TOL, k
+  for k in ("heatmap", "point"):
+    assert rel_l2(alone["grounding"][k][0], want["grounding"][k][1][keep]) <= TOL, k
+
+
+# ----------------------------------------------------------------------------------------------- losses
+
+
+def loss_batch(outputs: dict, seed: int, patch: int) -> dict[str, np.ndarray]:
+  """Targets for every loss term over T = S + 1 frames: partial depth (one frame without), a target
+  mask for sample 0 only, visibility mixed, a padded frame in the pose mask."""
+  b, t, h, w = outputs["mask_logits"].shape
+  rng = np.random.default_rng(seed)
+  pose_mask = outputs["frame_mask"].numpy().copy()
+  depth_mask = rng.random((b, t, h, w)) < 0.8
+  depth_mask[0, 1] = False  # a frame without depth
+  pose = outputs["pose_enc"].numpy()
+  return {
+      "pose_enc": (pose + 0.3 * rng.normal(size=pose.shape)).astype(np.float32), "pose_mask": pose_mask,
+      "depth": (outputs["depth"].numpy()[..., 0] * rng.uniform(0.5, 1.5, (b, t, h, w))).astype(np.float32),
+      "depth_mask": depth_mask,
+      "world_points": (outputs["world_points"].numpy() + rng.normal(size=(b, t, h, w, 3))).astype(np.float32),
+      "target_mask": rng.random((b, t, h, w)) < 0.3,
+      "target_visible": rng.random((b, t)) < 0.7,
+      "target_point": rng.random((b, t, 2)).astype(np.float32),
+      "has_target_mask": np.array([True, False])[:b],
+  }
+
+
+TERMS = ("camera", "camera_T", "camera_R", "camera_FL", "depth", "depth_conf", "depth_reg", "depth_grad", "point",
+         "point_conf", "point_reg", "point_grad", "heatmap", "visibility", "coord", "mask", "mask_bce", "mask_dice",
+         "total")
+
+
+def loss_outputs(want: dict) -> dict:
+  keys = ("pose_enc_list", "depth", "depth_conf", "world_points", "world_points_conf", "grounding", "mask_logits")
+  return {k: want[k] for k in keys}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sparse_depth", [False, True])
+def test_loss_terms_match_reference(results, sparse_depth):
+  """Each loss term, JAX against torch, on the same outputs (the reference's) and targets. With sparse
+  depth fewer than 1000 pixels are valid, so the quantile filter's other branch runs."""
+  _, _, _, want = results("three_frames_padded")
+  patch = TINY.geometry.patch_size
+  batch = loss_batch(want, seed=7, patch=patch)
+  if sparse_depth:
+    batch["depth_mask"] &= np.random.default_rng(8).random(batch["depth_mask"].shape) < 0.01
+  cfg = L.LossConfig()
+  outputs = loss_outputs(want)
+  t_total, t_metrics = TL.total_loss(outputs, {k: torch.from_numpy(v) for k, v in batch.items()}, cfg, patch)
+  j_outputs = jax.tree.map(lambda v: jnp.asarray(v.numpy()), outputs)
+  jax_loss = jax.jit(functools.partial(L.total_loss, cfg=cfg, patch=patch))
+  _, j_metrics = jax_loss(j_outputs, batch)
+  assert set(j_metrics) == set(t_metrics) == set(TERMS)
+  errors = {k: rel_l2(j_metrics[k], t_metrics[k].numpy()) for k in t_metrics}
+  assert max(errors.values()) <= TOL, {k: f"{v:.1e}" for k, v in errors.items() if v > TOL}
+  assert all(float(v) != 0.0 for k, v in t_metrics.items()), t_metrics  # every term is supervised here
+  # Missing supervision contributes nothing: no target mask at all makes the mask and grounding terms 0.
+  none = dict(batch, has_target_mask=np.zeros_like(batch["has_target_mask"]))
+  _, t_none = TL.total_loss(outputs, {k: torch.from_numpy(v) for k, v in none.items()}, cfg, patch)
+  _, j_none = jax_loss(j_outputs, none)
+  for k in ("mask", "mask_bce", "heatmap", "visibility", "coord"):
+    assert float(t_none[k]) == 0.0 and float(j_none[k]) == 0.0, k
+  assert rel_l2(j_none["total"], t_none["total"].numpy()) <= TOL
