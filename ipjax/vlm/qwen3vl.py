@@ -452,13 +452,16 @@ def causal_attention(q: Array, k: Array, v: Array, key_mask: Array, implementati
     raise ValueError(f"unknown attention implementation {implementation!r}; choose auto, xla, cudnn or head_major")
   b, s, h, d = q.shape
   kv = k.shape[2]
-  qg = q.reshape(b, s, kv, h // kv, d)
-  scores = jnp.einsum("bqkgd,bskd->bkgqs", qg * jnp.asarray(scale, q.dtype), k, preferred_element_type=jnp.float32)
+  # Head-major operands: with [B, S, heads, D] operands XLA:CPU picks a layout for the probs @ v
+  # product that is ~10x slower than this explicit transpose.
+  qh = jnp.transpose(q.reshape(b, s, kv, h // kv, d), (0, 2, 3, 1, 4))  # [B, KV, G, S, D]
+  kh, vh = jnp.swapaxes(k, 1, 2), jnp.swapaxes(v, 1, 2)  # [B, KV, S, D]
+  scores = jnp.einsum("bkgqd,bksd->bkgqs", qh * jnp.asarray(scale, q.dtype), kh, preferred_element_type=jnp.float32)
   allowed = jnp.tril(jnp.ones((s, s), bool))[None] & key_mask[:, None, :]  # [B, Sq, Sk]
   scores = jnp.where(allowed[:, None, None], scores, jnp.finfo(jnp.float32).min)
   probs = jax.nn.softmax(scores, axis=-1).astype(v.dtype)
-  out = jnp.einsum("bkgqs,bskd->bqkgd", probs, v)
-  return out.reshape(b, s, h, d)
+  out = jnp.einsum("bkgqs,bksd->bkgqd", probs, vh)
+  return jnp.transpose(out, (0, 3, 1, 2, 4)).reshape(b, s, h, d)
 
 
 def _subkey(key: Array | None, i: int) -> Array | None:
