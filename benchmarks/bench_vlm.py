@@ -10,7 +10,8 @@ hidden 64) is written once as an HF folder; transformers (the precompute job's h
 after layer 35's V projection) and the jitted Flax model (stopping at the same point) each run in
 their own process on the same processor outputs, alternating (torch, flax, torch, flax), each with
 `--threads` CPU threads (default 1: on a CPU shared with other jobs more threads oversubscribe it and
-time mostly the contention); the number to read is the ratio flax / torch measured in this run. Writes benchmarks/results/vlm_forward.json.
+time mostly the contention); the number to read is the ratio flax / torch measured in this run.
+Writes benchmarks/results/vlm_forward.json.
 
 memory: a subprocess with XLA_FLAGS=--xla_force_host_platform_device_count=8 builds the 4B model
 abstractly (`nnx.eval_shape`, nothing allocated) with LoRA on q/k/v/o, shards every large parameter
@@ -45,7 +46,8 @@ def small_config():
 
   from ipjax.vlm import tiny
   d = tiny.tiny_config().to_dict()
-  d["text_config"].update(hidden_size=256, intermediate_size=768, num_attention_heads=8, num_key_value_heads=4)
+  d["text_config"].update(hidden_size=256, intermediate_size=768, num_attention_heads=8,
+                          num_key_value_heads=4)
   d["vision_config"].update(depth=6, hidden_size=64, intermediate_size=128, num_heads=2, out_hidden_size=256,
                             deepstack_visual_indexes=[1, 3, 5])
   return Qwen3VLConfig.from_dict(d)
@@ -89,8 +91,8 @@ def worker_torch(folder: str, npz: str, reps: int, threads: int) -> dict:
 
   stats = time_runs(run, reps, warmup=1)
   params = sum(p.numel() for p in vlm.model.parameters())
-  return dict(stats, impl="transformers", threads=torch.get_num_threads(), params=params, peak_rss_gib=peak_rss_gib(),
-              seq=int(inputs["input_ids"].shape[1]))
+  return dict(stats, impl="transformers", threads=torch.get_num_threads(), params=params,
+              peak_rss_gib=peak_rss_gib(), seq=int(inputs["input_ids"].shape[1]))
 
 
 def worker_jax(folder: str, npz: str, reps: int, threads: int) -> dict:
@@ -107,8 +109,9 @@ def worker_jax(folder: str, npz: str, reps: int, threads: int) -> dict:
   compiled = fwd.lower(model, batch).compile()
   compile_s = time.perf_counter() - t0
   stats = time_runs(lambda: jax.block_until_ready(compiled(model, batch)), reps, warmup=1)
-  return dict(stats, impl="flax", threads=threads, compile_s=compile_s, params=int(sum(v.size for v in params.values())),
-              peak_rss_gib=peak_rss_gib(), seq=int(batch["input_ids"].shape[1]))
+  return dict(stats, impl="flax", threads=threads, compile_s=compile_s,
+              params=int(sum(v.size for v in params.values())), peak_rss_gib=peak_rss_gib(),
+              seq=int(batch["input_ids"].shape[1]))
 
 
 def jax_thread_env(threads: int) -> dict:
@@ -129,8 +132,8 @@ def bench_forward(reps: int, threads: int, rounds: int) -> dict:
     for _ in range(rounds):
       for impl in ("torch", "jax"):
         env = jax_thread_env(threads) if impl == "jax" else {}
-        runs[impl].append(run_worker("benchmarks.bench_vlm", ["--worker", impl, folder, npz, str(reps), str(threads)],
-                                     env=env))
+        args = ["--worker", impl, folder, npz, str(reps), str(threads)]
+        runs[impl].append(run_worker("benchmarks.bench_vlm", args, env=env))
   rows = []
   for impl, results in runs.items():
     times = [t for r in results for t in r["runs"]]
@@ -192,30 +195,37 @@ def worker_memory(remat: str, frozen_dtype: str, rank: int) -> dict:
     frozen = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, jnp.bfloat16), frozen)
   mesh = sharding.make_mesh(fsdp=n_dev)
   stacked = ("visual.blocks", "language_model.layers")
-  with_sharding = lambda tree: jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), tree,
-                                            sharding.fsdp_shardings(tree, mesh, stacked_paths=stacked))
+
+  def with_sharding(tree):
+    shardings = sharding.fsdp_shardings(tree, mesh, stacked_paths=stacked)
+    return jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), tree, shardings)
+
   train, frozen = with_sharding(train), with_sharding(frozen)
   tx = optim.make_optimizer(rules, {"lora": optax.adamw(1e-4)})
   opt_state = jax.eval_shape(tx.init, train)
   opt_state = with_sharding(opt_state)
 
   batch = synthetic_batch(cfg, n_dev)
-  batch_sharding = {k: NamedSharding(mesh, P("fsdp") if k != "position_ids" else P(None, "fsdp"))
-                    if k not in ("token_index",) else NamedSharding(mesh, P()) for k in batch}
-  abs_batch = {k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=batch_sharding[k]) for k, v in batch.items()}
+  # Batch-major arrays split over the devices; M-RoPE positions are [3, B, S]; token_index is global.
+  spec = {"position_ids": P(None, "fsdp"), "token_index": P()}
+  batch_sharding = {k: NamedSharding(mesh, spec.get(k, P("fsdp"))) for k in batch}
+  abs_batch = {k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=batch_sharding[k])
+               for k, v in batch.items()}
 
   def step(train, opt_state, frozen, batch):
     def loss_fn(t):
       m = nnx.merge(graphdef, t, frozen)
       out = m(batch)
-      return jnp.mean(jnp.square(out["k"].astype(jnp.float32))) + jnp.mean(jnp.square(out["v"].astype(jnp.float32)))
+      k, v = out["k"].astype(jnp.float32), out["v"].astype(jnp.float32)
+      return jnp.mean(jnp.square(k)) + jnp.mean(jnp.square(v))
 
     loss, grads = jax.value_and_grad(loss_fn)(train)
     updates, opt_state = tx.update(grads, opt_state, train)
     return optax.apply_updates(train, updates), opt_state, loss
 
   shard_of = lambda tree: jax.tree.map(lambda s: s.sharding, tree)
-  jitted = jax.jit(step, in_shardings=(shard_of(train), shard_of(opt_state), shard_of(frozen), batch_sharding),
+  jitted = jax.jit(step,
+                   in_shardings=(shard_of(train), shard_of(opt_state), shard_of(frozen), batch_sharding),
                    out_shardings=(shard_of(train), shard_of(opt_state), NamedSharding(mesh, P())),
                    donate_argnums=(0, 1))
   t0 = time.perf_counter()
@@ -248,7 +258,8 @@ def bench_memory(variants: list[tuple[str, str]], rank: int) -> dict:
   print(table(rows, ["remat", "frozen_dtype", "lora_rank", "batch", "seq", "argument_gib", "temp_gib",
                      "output_gib", "alias_gib", "peak_per_device_gib", "compile_s"]))
   payload = dict(rows=rows, machine=machine(),
-                 note="per-device bytes from compiled.memory_analysis() on 8 fake CPU devices; fsdp=8, compute bf16")
+                 note="per-device bytes from compiled.memory_analysis() on 8 fake CPU devices; fsdp=8, "
+                      "compute bf16")
   print("wrote", write_json("vlm_lora_memory_fsdp8.json", payload))
   return payload
 

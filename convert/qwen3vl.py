@@ -218,7 +218,8 @@ def export_hf(params: Mapping[tuple[str, ...], np.ndarray], config_dict: Mapping
       progress(i + 1, n)
   if n > 1:
     with open(os.path.join(out, INDEX), "w") as f:
-      json.dump({"metadata": {"total_size": total}, "weight_map": dict(sorted(weight_map.items()))}, f, indent=2)
+      index = {"metadata": {"total_size": total}, "weight_map": dict(sorted(weight_map.items()))}
+      json.dump(index, f, indent=2)
   return {"tensors": len(weight_map), "bytes": total, "shards": n, "dtype": name}
 
 
@@ -260,13 +261,14 @@ def _export_cli(args) -> int:
     bars[0].update(1)
 
   try:
-    report = export_hf(params, config_dict, args.out, base=args.base, dtype=args.dtype, lora_alpha=args.lora_alpha,
-                       max_shard_bytes=int(args.max_shard_gb * 2 ** 30), progress=progress)
+    report = export_hf(params, config_dict, args.out, base=args.base, dtype=args.dtype,
+                       lora_alpha=args.lora_alpha, max_shard_bytes=int(args.max_shard_gb * 2 ** 30),
+                       progress=progress)
   finally:
     for bar in bars:
       bar.close()
-  print(f"wrote {report['tensors']} tensors ({report['bytes'] / 1e9:.2f} GB {report['dtype']}, {report['shards']} "
-        f"shard(s)) -> {args.out}")
+  print(f"wrote {report['tensors']} tensors ({report['bytes'] / 1e9:.2f} GB {report['dtype']}, "
+        f"{report['shards']} shard(s)) -> {args.out}")
   return 0
 
 

@@ -31,7 +31,8 @@ def make_mesh(data: int = 1, fsdp: int = -1, tensor: int = 1, devices: Sequence 
       raise ValueError(f"{len(devices)} devices do not split into {sizes}")
     sizes[sizes.index(-1)] = len(devices) // known
   if int(np.prod(sizes)) != len(devices):
-    raise ValueError(f"mesh {dict(zip(AXES, sizes))} needs {int(np.prod(sizes))} devices, have {len(devices)}")
+    raise ValueError(f"mesh {dict(zip(AXES, sizes))} needs {int(np.prod(sizes))} devices, "
+                     f"have {len(devices)}")
   return jax.make_mesh(tuple(sizes), AXES, axis_types=(axis_type,) * 3, devices=devices)
 
 
@@ -51,7 +52,8 @@ def fsdp_spec(shape: Sequence[int], axis_size: int, axis: str = "fsdp", min_size
   return P()
 
 
-def fsdp_shardings(tree, mesh: Mesh, axis: str = "fsdp", stacked_paths: Sequence[str] = (), min_size: int = 2 ** 14):
+def fsdp_shardings(tree, mesh: Mesh, axis: str = "fsdp", stacked_paths: Sequence[str] = (),
+                   min_size: int = 2 ** 14):
   """NamedShardings for every array-like leaf of `tree` (arrays or ShapeDtypeStructs).
 
   stacked_paths: substrings of dotted leaf paths whose leaves carry a leading layer axis.

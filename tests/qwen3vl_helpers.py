@@ -1,4 +1,5 @@
-"""Shared pieces of the Flax Qwen3-VL, converter and LoRA tests: a perturbed tiny HF folder, inputs, the HF oracle."""
+"""Shared pieces of the Flax Qwen3-VL, converter and LoRA tests: a perturbed tiny HF folder, inputs and
+the transformers oracle."""
 
 from __future__ import annotations
 

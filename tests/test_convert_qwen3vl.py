@@ -64,7 +64,8 @@ def test_cli_round_trip_is_bit_identical_and_loads_in_transformers(tiny_dir, tmp
 
 
 def test_bf16_sharded_untied_round_trip(tmp_path):
-  src = write_perturbed_tiny(str(tmp_path / "src"), seed=4, dtype=torch.bfloat16, untied=True, max_shard_size="2MB")
+  src = write_perturbed_tiny(str(tmp_path / "src"), seed=4, dtype=torch.bfloat16, untied=True,
+                             max_shard_size="2MB")
   assert os.path.isfile(os.path.join(src, cq.INDEX))
   params, report, cfg = cq.import_hf(src)
   assert report["skipped"] == 1 and report["source_dtypes"] == ["bfloat16"]  # lm_head.weight

@@ -17,7 +17,8 @@ from ipjax import optim
 from ipjax.model.init import from_params
 from ipjax.vlm import hf_kv, qwen3vl as q
 from ipjax.vlm.lora import LORA_RULES, LoRAConfig, LoRALinear, merge_lora, with_base_params
-from tests.qwen3vl_helpers import INSTRUCTION, LAYERS, frames, hf_reference, process, rel, write_perturbed_tiny
+from tests.qwen3vl_helpers import (INSTRUCTION, LAYERS, frames, hf_reference, process, rel,
+                                    write_perturbed_tiny)
 
 torch.set_num_threads(1)
 
@@ -50,7 +51,8 @@ def setup(tmp_path_factory):
 
 
 def lora_model(setup, lora=LORA, seed=0) -> q.Qwen3VL:
-  return with_base_params(lambda r: q.Qwen3VL(setup["cfg"], kv_layers=LAYERS, lora=lora, rngs=r), setup["base"], seed)
+  factory = lambda r: q.Qwen3VL(setup["cfg"], kv_layers=LAYERS, lora=lora, rngs=r)
+  return with_base_params(factory, setup["base"], seed)
 
 
 def test_zero_b_leaves_outputs_unchanged(setup):
@@ -101,10 +103,11 @@ def test_training_moves_only_trainable_params_and_merged_export_matches_transfor
   for _ in range(3):
     train, opt_state, loss, grads = step(train, opt_state, frozen, setup["batch"])
     losses.append(float(loss))
-  assert jax.tree.structure(grads) == jax.tree.structure(train)  # gradients exist for the trainable subset only
+  assert jax.tree.structure(grads) == jax.tree.structure(train)  # gradients for the trainable subset only
   assert losses[-1] < losses[0]
   trained = nnx.merge(graphdef, train, frozen)
-  after = {tuple(map(str, p)): np.asarray(v[...]) for p, v in nnx.to_flat_state(nnx.state(trained, nnx.Param))}
+  after = {tuple(map(str, p)): np.asarray(v[...])
+           for p, v in nnx.to_flat_state(nnx.state(trained, nnx.Param))}
   moved = {".".join(p) for p in before if not np.array_equal(before[p], after[p])}
   assert moved == train_paths  # every trainable leaf moved, nothing else did (bit for bit)
 
@@ -123,7 +126,8 @@ def test_training_moves_only_trainable_params_and_merged_export_matches_transfor
   merged = merge_lora(vlm_params, LORA)
   assert not any(str(p[-1]).startswith("lora") for p in merged)
   qk = ("language_model", "layers", "self_attn", "q_proj")
-  want = vlm_params[qk + ("kernel",)] + LORA.scale * vlm_params[qk + ("lora_a",)] @ vlm_params[qk + ("lora_b",)]
+  a, b = vlm_params[qk + ("lora_a",)], vlm_params[qk + ("lora_b",)]
+  want = vlm_params[qk + ("kernel",)] + LORA.scale * a @ b
   np.testing.assert_allclose(merged[qk + ("kernel",)], want, rtol=1e-6, atol=1e-7)
 
 
@@ -133,8 +137,8 @@ def test_dropout_needs_a_key_and_is_deterministic_given_one():
   x = jnp.asarray(np.random.default_rng(0).normal(size=(3, 8)), jnp.float32)
   k = jax.random.key(1)
   plain = lin(x)
-  np.testing.assert_allclose(plain, x @ lin.kernel[...] + lin.bias[...] + 2.0 * (x @ lin.lora_a[...]) @ lin.lora_b[...],
-                             rtol=1e-6)
+  want = x @ lin.kernel[...] + lin.bias[...] + 2.0 * (x @ lin.lora_a[...]) @ lin.lora_b[...]
+  np.testing.assert_allclose(plain, want, rtol=1e-6)
   assert not np.allclose(lin(x, k), plain)
   np.testing.assert_array_equal(lin(x, k), lin(x, k))
 
@@ -156,7 +160,8 @@ def test_lora_config_and_labels():
     optim.make_optimizer(RULES, {"lora": optax.adam(1e-3)})
   # The full-tree optimizer freezes: with gradients for every leaf, frozen leaves get exactly zero updates
   # and no state (plain `optax.masked` would pass their raw gradients through).
-  tree = {"vlm": {"q_proj": {"kernel": jnp.ones((4, 3)), "lora_a": jnp.ones((4, 2)), "lora_b": jnp.zeros((2, 3))}},
+  proj = {"kernel": jnp.ones((4, 3)), "lora_a": jnp.ones((4, 2)), "lora_b": jnp.zeros((2, 3))}
+  tree = {"vlm": {"q_proj": proj},
           "head": {"kernel": jnp.ones((3,))}}
   tx = optim.make_optimizer(RULES, {"lora": optax.sgd(0.1), "head": optax.adam(0.1)})
   state = tx.init(tree)
@@ -166,7 +171,8 @@ def test_lora_config_and_labels():
   assert np.asarray(updates["vlm"]["q_proj"]["lora_a"]).all() and np.asarray(updates["head"]["kernel"]).all()
   flat = {("vlm", "q_proj", "lora_a"): 1, ("vlm", "q_proj", "kernel"): 2, ("head", "kernel"): 3}
   train, frozen = optim.split_by_label(flat, RULES)
-  assert set(train) == {("vlm", "q_proj", "lora_a"), ("head", "kernel")} and set(frozen) == {("vlm", "q_proj", "kernel")}
+  assert set(train) == {("vlm", "q_proj", "lora_a"), ("head", "kernel")}
+  assert set(frozen) == {("vlm", "q_proj", "kernel")}
 
 
 def test_fsdp_specs_split_the_largest_divisible_dim():

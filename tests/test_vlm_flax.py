@@ -14,7 +14,8 @@ from transformers.vision_utils import get_vision_interpolation_indices_and_weigh
 from convert import qwen3vl as cq
 from ipjax.model.init import from_params
 from ipjax.vlm import hf_kv, qwen3vl as q
-from tests.qwen3vl_helpers import INSTRUCTION, LAYERS, frames, hf_reference, process, rel, write_perturbed_tiny
+from tests.qwen3vl_helpers import (INSTRUCTION, LAYERS, frames, hf_reference, process, rel,
+                                    write_perturbed_tiny)
 
 torch.set_num_threads(1)
 
@@ -78,7 +79,8 @@ def test_deepstack_matters_here(setup):
 
 def test_fusion_kv_layout_equals_the_precompute_job(setup):
   """Same-grid frames (the image policy's case): `sample_kv` == hf_kv.extract_kv, and the jitted
-  `gather_kv` gives the same arrays with a batch axis; a right-padded batch of two samples."""
+  `gather_kv` gives the same arrays with a batch axis. A right-padded batch of two samples of different
+  lengths, so padding (attention mask, M-RoPE positions, image-token order over the batch) is covered."""
   vlm, cfg, model = setup["vlm"], setup["cfg"], setup["model"]
   items = [(frames(5, 2, 128, 128), INSTRUCTION), (frames(6, 3, 128, 128), "go to the door")]
   ref = hf_kv.extract_kv(vlm, items, LAYERS, storage_bf16=False)
@@ -99,7 +101,8 @@ def test_fusion_kv_layout_equals_the_precompute_job(setup):
     f, t = r.image_k.shape[1], r.text_k.shape[1]
     np.testing.assert_array_equal(np.asarray(gathered["image_k"][b, :, :f]), o.image_k)
     np.testing.assert_array_equal(np.asarray(gathered["text_v"][b, :, :t]), o.text_v)
-    assert not np.asarray(gathered["image_k"][b, :, f:]).any() and not np.asarray(gathered["text_k"][b, :, t:]).any()
+    assert not np.asarray(gathered["image_k"][b, :, f:]).any()
+    assert not np.asarray(gathered["text_k"][b, :, t:]).any()
     assert gathered["frame_valid"][b].sum() == f and gathered["text_valid"][b].sum() == t
   # bf16 storage: the same rounding as the precompute's writer (nearest even), up to 1-ulp ties.
   bf = q.sample_kv(out, layouts, LAYERS)[0]
@@ -111,8 +114,8 @@ def test_mrope_positions_match_get_rope_index(setup):
   vlm, cfg = setup["vlm"], setup["cfg"]
   imgs = two_sizes(7) + [frames(9, 1, 64, 200)[0]]
   inputs = process(vlm, imgs, ["short", INSTRUCTION], [1, 2])
-  want, _ = vlm.model.get_rope_index(inputs["input_ids"], inputs["mm_token_type_ids"], inputs["image_grid_thw"],
-                                     attention_mask=inputs["attention_mask"])
+  want, _ = vlm.model.get_rope_index(inputs["input_ids"], inputs["mm_token_type_ids"],
+                                     inputs["image_grid_thw"], attention_mask=inputs["attention_mask"])
   got = q.mrope_position_ids(inputs["input_ids"], inputs["attention_mask"], inputs["image_grid_thw"],
                              cfg.image_token_id, 2)
   np.testing.assert_array_equal(got, want.numpy())
@@ -135,20 +138,11 @@ def test_vision_positions_and_position_grid_taps_match_transformers(setup):
   assert lay["token_index"].tolist() == list(range(12)) + list(range(15, 30)) + list(range(30, 34))
 
 
-def test_batched_forward_equals_one_sample_at_a_time(setup):
-  vlm, cfg, model = setup["vlm"], setup["cfg"], setup["model"]
-  a, b = frames(11, 2, 96, 128), frames(12, 1, 96, 128)
-  both = q.prepare_batch(process(vlm, list(a) + list(b), [INSTRUCTION, "left"], [2, 1]), cfg)
-  one = q.prepare_batch(process(vlm, list(b), ["left"], [1]), cfg)
-  kb, ko = setup["fwd"](model, both)["k"], setup["fwd"](model, one)["k"]
-  s = ko.shape[2]
-  assert rel(kb[:, 1, :s], ko[:, 0]) <= 1e-6  # float32 noise only (the padded batch has other shapes)
-
-
 @pytest.mark.parametrize("impl", ["xla", "head_major"])
 def test_causal_gqa_attention_implementations_agree(impl):
   rng = np.random.default_rng(0)
-  q_, k, v = (jnp.asarray(rng.normal(size=s), jnp.float32) for s in ((2, 7, 4, 8), (2, 7, 2, 8), (2, 7, 2, 8)))
+  shapes = ((2, 7, 4, 8), (2, 7, 2, 8), (2, 7, 2, 8))
+  q_, k, v = (jnp.asarray(rng.normal(size=s), jnp.float32) for s in shapes)
   mask = jnp.asarray(np.arange(7)[None] < np.array([[7], [5]]))
   out = q.causal_attention(q_, k, v, mask, impl)
   # Reference: repeat kv heads (HF repeat_kv: query head h reads kv head h // 2), explicit loops.
@@ -169,14 +163,16 @@ RELEASED_4B = {  # Qwen3-VL-4B-Instruct config.json as released (transformers 4.
   "architectures": ["Qwen3VLForConditionalGeneration"], "image_token_id": 151655, "model_type": "qwen3_vl",
   "text_config": {
     "attention_bias": False, "attention_dropout": 0.0, "bos_token_id": 151643, "dtype": "bfloat16",
-    "eos_token_id": 151645, "head_dim": 128, "hidden_act": "silu", "hidden_size": 2560, "initializer_range": 0.02,
+    "eos_token_id": 151645, "head_dim": 128, "hidden_act": "silu", "hidden_size": 2560,
+    "initializer_range": 0.02,
     "intermediate_size": 9728, "max_position_embeddings": 262144, "model_type": "qwen3_vl_text",
     "num_attention_heads": 32, "num_hidden_layers": 36, "num_key_value_heads": 8, "rms_norm_eps": 1e-06,
     "rope_scaling": {"mrope_interleaved": True, "mrope_section": [24, 20, 20], "rope_type": "default"},
     "rope_theta": 5000000, "tie_word_embeddings": True, "use_cache": True, "vocab_size": 151936},
   "tie_word_embeddings": True, "transformers_version": "4.57.0.dev0", "video_token_id": 151656,
   "vision_config": {
-    "deepstack_visual_indexes": [5, 11, 17], "depth": 24, "hidden_act": "gelu_pytorch_tanh", "hidden_size": 1024,
+    "deepstack_visual_indexes": [5, 11, 17], "depth": 24, "hidden_act": "gelu_pytorch_tanh",
+    "hidden_size": 1024,
     "in_channels": 3, "initializer_range": 0.02, "intermediate_size": 4096, "model_type": "qwen3_vl",
     "num_heads": 16, "num_position_embeddings": 2304, "out_hidden_size": 2560, "patch_size": 16,
     "spatial_merge_size": 2, "temporal_patch_size": 2},
@@ -189,7 +185,8 @@ def test_config_reads_the_released_4b_and_the_tiny_folder(setup, tmp_path):
   t, v = cfg.text, cfg.vision
   assert (t.hidden_size, t.num_hidden_layers, t.num_attention_heads, t.num_key_value_heads, t.head_dim) == \
     (2560, 36, 32, 8, 128)
-  assert (t.rope_theta, t.mrope_section, t.intermediate_size, t.vocab_size) == (5e6, (24, 20, 20), 9728, 151936)
+  assert (t.rope_theta, t.mrope_section, t.intermediate_size, t.vocab_size) == \
+    (5e6, (24, 20, 20), 9728, 151936)
   assert (v.depth, v.hidden_size, v.num_heads, v.head_dim, v.deepstack_visual_indexes, v.rope_theta) == \
     (24, 1024, 16, 64, (5, 11, 17), 10000.0)
   assert cfg.tie_word_embeddings and cfg.image_token_id == 151655

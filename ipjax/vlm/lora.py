@@ -63,7 +63,8 @@ class LoRAConfig:
 
   @classmethod
   def from_mapping(cls, d: Mapping | None) -> "LoRAConfig | None":
-    """From a dict / ml_collections ConfigDict (keys rank, alpha, dropout, targets); None or rank 0 -> None."""
+    """From a dict / ml_collections ConfigDict (keys rank, alpha, dropout, targets); None or rank 0 ->
+    None."""
     if d is None:
       return None
     d = dict(d)

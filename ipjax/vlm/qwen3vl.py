@@ -124,7 +124,8 @@ class Qwen3VLConfig:
     if t.head_dim != 2 * sum(t.mrope_section):
       problems.append(f"text head_dim {t.head_dim} != 2 * sum(mrope_section {list(t.mrope_section)})")
     if 3 * max(t.mrope_section[1:]) > t.head_dim // 2:
-      problems.append(f"mrope_section {list(t.mrope_section)} does not interleave into {t.head_dim // 2} slots")
+      problems.append(f"mrope_section {list(t.mrope_section)} does not interleave into {t.head_dim // 2} "
+                      f"slots")
     if t.num_attention_heads % t.num_key_value_heads:
       problems.append(f"{t.num_attention_heads} heads are not a multiple of {t.num_key_value_heads} kv heads")
     if v.hidden_size % v.num_heads or v.head_dim % 4:
@@ -178,7 +179,8 @@ class Qwen3VLConfig:
       deepstack_visual_indexes=tuple(int(i) for i in v.get("deepstack_visual_indexes", (8, 16, 24))),
       patch_size=int(v.get("patch_size", 16)), temporal_patch_size=int(v.get("temporal_patch_size", 2)),
       spatial_merge_size=int(v.get("spatial_merge_size", 2)), in_channels=int(v.get("in_channels", 3)),
-      hidden_act=str(v.get("hidden_act", "gelu_pytorch_tanh")), rope_theta=float(vrope.get("rope_theta", 10000.0)))
+      hidden_act=str(v.get("hidden_act", "gelu_pytorch_tanh")),
+      rope_theta=float(vrope.get("rope_theta", 10000.0)))
     return cls(text=text, vision=vision, image_token_id=int(d.get("image_token_id", 151655)),
                video_token_id=int(d.get("video_token_id", 151656)),
                vision_start_token_id=int(d.get("vision_start_token_id", 151652)),
@@ -232,7 +234,8 @@ def mrope_slots(head_dim: int, sections: Sequence[int]) -> np.ndarray:
   return slots
 
 
-def mrope_tables(position_ids: Array, head_dim: int, theta: float, sections: Sequence[int]) -> tuple[Array, Array]:
+def mrope_tables(position_ids: Array, head_dim: int, theta: float,
+                 sections: Sequence[int]) -> tuple[Array, Array]:
   """position_ids int `[3, B, S]` -> cos, sin float32 `[B, S, head_dim]` (interleaved M-RoPE)."""
   inv = jnp.asarray(inverse_frequencies(head_dim, theta))
   freqs = position_ids[..., None].astype(jnp.float32) * inv  # [3, B, S, D/2]
@@ -271,7 +274,8 @@ class Conv3dPatch(nnx.Module):
   flattened patches in (C, T, P, P) order, `[..., C*T*P*P]` -> `[..., O]`.
   """
 
-  def __init__(self, in_channels: int, out_features: int, kernel: tuple[int, int, int], *, dtype, rngs: nnx.Rngs):
+  def __init__(self, in_channels: int, out_features: int, kernel: tuple[int, int, int], *, dtype,
+               rngs: nnx.Rngs):
     t, p, q = kernel
     fan_in = in_channels * t * p * q
     self.kernel = nnx.Param(nnx.initializers.lecun_normal(in_axis=(0, 1, 2, 3), out_axis=4)(
@@ -385,8 +389,8 @@ class VisionModel(nnx.Module):
     self.cfg, self.dtype, self.remat = cfg, dtype, remat
     self.patch_embed = PatchEmbed(cfg, dtype=dtype, rngs=rngs)
     self.pos_embed = nnx.Embed(cfg.num_position_embeddings, cfg.hidden_size, rngs=rngs)
-    self.blocks = _stacked(cfg.depth, rngs, lambda r: VisionBlock(cfg, dtype=dtype, attention_impl=attention_impl,
-                                                                  rngs=r))
+    self.blocks = _stacked(cfg.depth, rngs,
+                           lambda r: VisionBlock(cfg, dtype=dtype, attention_impl=attention_impl, rngs=r))
     self.merger = PatchMerger(cfg, postshuffle_norm=False, dtype=dtype, rngs=rngs)
     self.deepstack_merger_list = nnx.List([PatchMerger(cfg, postshuffle_norm=True, dtype=dtype, rngs=rngs)
                                            for _ in cfg.deepstack_visual_indexes])
@@ -449,14 +453,16 @@ def causal_attention(q: Array, k: Array, v: Array, key_mask: Array, implementati
     return jax.nn.dot_product_attention(q, k, v, scale=scale, is_causal=True, mask=key_mask[:, None, None, :],
                                         implementation="xla")
   if implementation != "head_major":
-    raise ValueError(f"unknown attention implementation {implementation!r}; choose auto, xla, cudnn or head_major")
+    raise ValueError(f"unknown attention implementation {implementation!r}; "
+                     f"choose auto, xla, cudnn or head_major")
   b, s, h, d = q.shape
   kv = k.shape[2]
   # Head-major operands: with [B, S, heads, D] operands XLA:CPU picks a layout for the probs @ v
   # product that is ~10x slower than this explicit transpose.
   qh = jnp.transpose(q.reshape(b, s, kv, h // kv, d), (0, 2, 3, 1, 4))  # [B, KV, G, S, D]
   kh, vh = jnp.swapaxes(k, 1, 2), jnp.swapaxes(v, 1, 2)  # [B, KV, S, D]
-  scores = jnp.einsum("bkgqd,bksd->bkgqs", qh * jnp.asarray(scale, q.dtype), kh, preferred_element_type=jnp.float32)
+  scores = jnp.einsum("bkgqd,bksd->bkgqs", qh * jnp.asarray(scale, q.dtype), kh,
+                      preferred_element_type=jnp.float32)
   allowed = jnp.tril(jnp.ones((s, s), bool))[None] & key_mask[:, None, :]  # [B, Sq, Sk]
   scores = jnp.where(allowed[:, None, None], scores, jnp.finfo(jnp.float32).min)
   probs = jax.nn.softmax(scores, axis=-1).astype(v.dtype)
@@ -472,7 +478,8 @@ class TextAttention(nnx.Module):
   def __init__(self, cfg: TextConfig, *, lora: LoRAConfig | None, dtype, attention_impl: str, rngs: nnx.Rngs):
     self.cfg, self.attention_impl = cfg, attention_impl
     hd, h, kv, d = cfg.head_dim, cfg.num_attention_heads, cfg.num_key_value_heads, cfg.hidden_size
-    proj = functools.partial(lora_lib.projection, lora=lora, use_bias=cfg.attention_bias, dtype=dtype, rngs=rngs)
+    proj = functools.partial(lora_lib.projection, lora=lora, use_bias=cfg.attention_bias, dtype=dtype,
+                             rngs=rngs)
     self.q_proj = proj("q_proj", d, h * hd)
     self.k_proj = proj("k_proj", d, kv * hd)
     self.v_proj = proj("v_proj", d, kv * hd)
@@ -491,7 +498,8 @@ class TextAttention(nnx.Module):
     b, s, _ = x.shape
     q = self.q_norm(lora_lib.apply(self.q_proj, x, _subkey(key, 0)).reshape(b, s, -1, self.cfg.head_dim))
     k, v = self.kv(x, key)
-    out = causal_attention(apply_rotary(q, cos, sin), apply_rotary(k, cos, sin), v, key_mask, self.attention_impl)
+    q, k_rot = apply_rotary(q, cos, sin), apply_rotary(k, cos, sin)
+    out = causal_attention(q, k_rot, v, key_mask, self.attention_impl)
     return lora_lib.apply(self.o_proj, out.reshape(b, s, -1), _subkey(key, 3)), k, v
 
 
@@ -600,8 +608,8 @@ class Qwen3VL(nnx.Module):
     remat_policy(remat)  # validates the name
     self.cfg, self.kv_layers, self.dtype = cfg, kv_layers, dtype
     self.visual = VisionModel(cfg.vision, dtype=dtype, attention_impl=attention_impl, remat=remat, rngs=rngs)
-    self.language_model = TextModel(cfg.text, lora=lora, dtype=dtype, attention_impl=attention_impl, remat=remat,
-                                    rngs=rngs)
+    self.language_model = TextModel(cfg.text, lora=lora, dtype=dtype, attention_impl=attention_impl,
+                                    remat=remat, rngs=rngs)
 
   def __call__(self, batch: Mapping[str, Array], *, return_hidden: bool = False,
                dropout_key: Array | None = None) -> dict:
@@ -615,9 +623,10 @@ class Qwen3VL(nnx.Module):
       order = jnp.maximum(jnp.cumsum(is_image.reshape(-1)) - 1, 0).reshape(ids.shape)
       embeds = jnp.where(is_image[..., None], jnp.take(tokens, order, axis=0).astype(embeds.dtype), embeds)
       if deep is not None:
-        deepstack = jnp.where(is_image[None, ..., None], jnp.take(deep, order, axis=1), 0.0).astype(embeds.dtype)
-    return self.language_model(embeds, jnp.asarray(batch["position_ids"]), jnp.asarray(batch["attention_mask"]),
-                               deepstack, self.kv_layers, return_hidden, dropout_key)
+        deep = jnp.take(deep, order, axis=1)
+        deepstack = jnp.where(is_image[None, ..., None], deep, 0.0).astype(embeds.dtype)
+    positions, mask = jnp.asarray(batch["position_ids"]), jnp.asarray(batch["attention_mask"])
+    return self.language_model(embeds, positions, mask, deepstack, self.kv_layers, return_hidden, dropout_key)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -629,7 +638,8 @@ def _np(x) -> np.ndarray:
 
 
 def vision_position_ids(h: int, w: int, merge: int) -> np.ndarray:
-  """int [h*w, 2] (row, col) of one image's patches in the processor's order (2 x 2 merge blocks, row-major)."""
+  """int [h*w, 2] (row, col) of one image's patches in the processor's order (2 x 2 merge blocks,
+  row-major)."""
   rows, cols = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
   shape = (h // merge, merge, w // merge, merge)
   return np.stack([rows.reshape(shape).transpose(0, 2, 1, 3).reshape(-1),
@@ -674,7 +684,8 @@ def vision_layout(grid_thw, cfg: VisionConfig, max_patches: int | None = None) -
   counts = grid.prod(-1)
   p = int(max_patches or counts.max())
   if counts.max() > p or p % unit:
-    raise ValueError(f"max_patches {p} must be a multiple of {unit} and >= the largest image ({counts.max()})")
+    raise ValueError(f"max_patches {p} must be a multiple of {unit} and >= the largest image "
+                     f"({counts.max()})")
   n = len(grid)
   out = dict(patch_index=np.zeros((n, p), np.int32), patch_mask=np.zeros((n, p), bool),
              rope_pos=np.zeros((n, p, 2), np.int32), interp_index=np.zeros((n, p, 4), np.int32),
@@ -726,7 +737,8 @@ def mrope_position_ids(input_ids, attention_mask, grid_thw, image_token_id: int,
           raise ValueError(f"batch row {b}: more image-token runs than image_grid_thw rows") from None
         gh, gw = h // merge, w // merge
         if t * gh * gw != e - k:
-          raise ValueError(f"batch row {b}: {e - k} image tokens for grid {[t, h, w]} ({t * gh * gw} expected)")
+          raise ValueError(f"batch row {b}: {e - k} image tokens for grid {[t, h, w]} "
+                           f"({t * gh * gw} expected)")
         tt, hh, ww = np.meshgrid(np.arange(t), np.arange(gh), np.arange(gw), indexing="ij")
         pos = np.stack([tt.reshape(-1), hh.reshape(-1), ww.reshape(-1)]) + cur
         pieces.append(pos)
@@ -739,7 +751,8 @@ def mrope_position_ids(input_ids, attention_mask, grid_thw, image_token_id: int,
   return out.astype(np.int32)
 
 
-def prepare_batch(processed: Mapping, cfg: Qwen3VLConfig, max_patches: int | None = None) -> dict[str, np.ndarray]:
+def prepare_batch(processed: Mapping, cfg: Qwen3VLConfig,
+                  max_patches: int | None = None) -> dict[str, np.ndarray]:
   """HF processor outputs (input_ids, attention_mask, pixel_values, image_grid_thw; torch or numpy) ->
   the numpy arrays `Qwen3VL.__call__` reads. Right padding is expected (as `hf_kv.prepare_inputs`)."""
   ids = _np(processed["input_ids"]).astype(np.int32)
@@ -756,7 +769,8 @@ def prepare_batch(processed: Mapping, cfg: Qwen3VLConfig, max_patches: int | Non
                        f"{(int(grid.prod(-1).sum()), cfg.vision.patch_dim)})")
     n_tok = int((grid.prod(-1) // cfg.vision.merge_unit).sum())
     if int((ids == cfg.image_token_id).sum()) != n_tok:
-      raise ValueError(f"{int((ids == cfg.image_token_id).sum())} image tokens in input_ids, {n_tok} from image_grid_thw")
+      raise ValueError(f"{int((ids == cfg.image_token_id).sum())} image tokens in input_ids, {n_tok} "
+                       f"from image_grid_thw")
     batch["pixel_values"] = pixel
     batch.update(vision_layout(grid, cfg.vision, max_patches))
   return batch
@@ -782,7 +796,8 @@ def token_layouts(batch: Mapping, grid_thw, ids, merge: int) -> list:
   return out
 
 
-def kv_index(layouts: Sequence, max_frames: int | None = None, max_text: int | None = None) -> dict[str, np.ndarray]:
+def kv_index(layouts: Sequence, max_frames: int | None = None,
+             max_text: int | None = None) -> dict[str, np.ndarray]:
   """Gather indices for `gather_kv` from `token_layouts`: image_index int32 [B, F, T_img], frame_valid
   bool [B, F], image_grid int32 [B, F, 2], text_index int32 [B, T_text], text_valid bool [B, T_text].
   All frames share one token grid (the image policy's), as in the stored KV."""
@@ -826,10 +841,12 @@ def gather_kv(out: Mapping[str, Array], index: Mapping[str, Array]) -> dict[str,
   img_idx, fv = jnp.asarray(index["image_index"]), jnp.asarray(index["frame_valid"])
   txt_idx, tv = jnp.asarray(index["text_index"]), jnp.asarray(index["text_valid"])
   return dict(image_k=take(k, img_idx, fv), image_v=take(v, img_idx, fv), text_k=take(k, txt_idx, tv),
-              text_v=take(v, txt_idx, tv), frame_valid=fv, text_valid=tv, image_grid=jnp.asarray(index["image_grid"]))
+              text_v=take(v, txt_idx, tv), frame_valid=fv, text_valid=tv,
+              image_grid=jnp.asarray(index["image_grid"]))
 
 
-def sample_kv(out: Mapping[str, Array], layouts: Sequence, layers: Sequence[int], storage_bf16: bool = True) -> list:
+def sample_kv(out: Mapping[str, Array], layouts: Sequence, layers: Sequence[int],
+              storage_bf16: bool = True) -> list:
   """The precompute job's per-sample `hf_kv.ExtractedKV` (numpy; bf16 for storage or float32)."""
   import ml_dtypes
 
@@ -841,6 +858,7 @@ def sample_kv(out: Mapping[str, Array], layouts: Sequence, layers: Sequence[int]
   for b, lay in enumerate(layouts):
     idx = lay.image_index()
     t0, t1 = lay.text
-    res.append(hf_kv.ExtractedKV(layers=tuple(layers), image_k=cast(k[:, b][:, idx]), image_v=cast(v[:, b][:, idx]),
-                                 image_grid=lay.grid, text_k=cast(k[:, b, t0:t1]), text_v=cast(v[:, b, t0:t1])))
+    res.append(hf_kv.ExtractedKV(
+      layers=tuple(layers), image_k=cast(k[:, b][:, idx]), image_v=cast(v[:, b][:, idx]), image_grid=lay.grid,
+      text_k=cast(k[:, b, t0:t1]), text_v=cast(v[:, b, t0:t1])))
   return res
