@@ -58,7 +58,7 @@ def quat_to_mat(quat: Array) -> Array:
 
 
 def standardize_quat(quat: Array) -> Array:
-  """Flips the sign of quaternions `[..., 4]` (XYZW) with qw < 0, so that qw >= 0 (q and -q are one rotation)."""
+  """Flips quaternions `[..., 4]` (XYZW) with qw < 0, so that qw >= 0 (q and -q are one rotation)."""
   xp = array_namespace(quat)
   q = _as_float(xp, quat)
   return xp.where(q[..., 3:4] < 0, -q, q)
@@ -134,7 +134,7 @@ def to_homogeneous(transform: Array) -> Array:
 
 
 def invert_rigid(transform: Array) -> Array:
-  """Closed-form inverse `[R^T | -R^T t]` of rigid transforms `[..., 3|4, 4]`; the result has the input's shape."""
+  """Closed-form inverse `[R^T | -R^T t]` of rigid transforms `[..., 3|4, 4]` (same shape out)."""
   xp = array_namespace(transform)
   t = _as_float(xp, transform)
   if t.shape[-1] != 4 or t.shape[-2] not in (3, 4):
@@ -187,7 +187,7 @@ def transform_points(transform: Array, points: Array) -> Array:
 
 
 def look_at_cam_to_world(eye: Array, target: Array, up: Array = (0.0, 0.0, 1.0)) -> Array:
-  """OpenCV camera-to-world `[..., 4, 4]` at `eye` looking at `target` with world `up` pointing up in the image.
+  """OpenCV camera-to-world `[..., 4, 4]` at `eye` looking at `target`, world `up` up in the image.
 
   z (forward) = target - eye, x (right) = z x up, y (down) = z x x. Undefined when looking along `up`.
   """
@@ -206,7 +206,7 @@ def look_at_cam_to_world(eye: Array, target: Array, up: Array = (0.0, 0.0, 1.0))
 # ----------------------------------------------------------------------------------------- intrinsics and FoV
 
 def fov_from_focal(focal: Array, size: Array) -> Array:
-  """Field of view (radians) of an image side of `size` pixels at focal length `focal` pixels: 2 atan(size/2/f)."""
+  """Field of view (radians) of `size` pixels at focal length `focal` pixels: 2 atan(size / 2 / f)."""
   xp = array_namespace(focal, size)
   return 2.0 * xp.arctan((_as_float(xp, size) / 2.0) / _as_float(xp, focal))
 
@@ -226,7 +226,8 @@ def intrinsics_matrix(fx: Array, fy: Array, cx: Array, cy: Array) -> Array:
   return xp.stack([fx, zero, cx, zero, fy, cy, zero, zero, one], axis=-1).reshape(fx.shape + (3, 3))
 
 
-def extri_intri_to_pose_encoding(extrinsics: Array, intrinsics: Array, image_size_hw: tuple[int, int]) -> Array:
+def extri_intri_to_pose_encoding(extrinsics: Array, intrinsics: Array,
+                                 image_size_hw: tuple[int, int]) -> Array:
   """World-to-camera extrinsics `[..., 3|4, 4]` and intrinsics `[..., 3, 3]` -> `absT_quaR_FoV` `[..., 9]`.
 
   `image_size_hw` is (H, W) in pixels, the size the intrinsics refer to.

@@ -62,8 +62,8 @@ def unpack(magic: bytes, record: bytes) -> tuple[dict[str, Any], dict[str, memor
   for entry in table:
     end = pos + entry["len"]
     if end > len(view):
-      raise CorruptRecord(f"truncated record: blob {entry['name']!r} ends at byte {end}, record has {len(view)}",
-                          meta)
+      raise CorruptRecord(
+          f"truncated record: blob {entry['name']!r} ends at byte {end}, record has {len(view)}", meta)
     data = view[pos:end]
     if zlib.crc32(data) != entry["crc"]:
       raise CorruptRecord(f"checksum mismatch in blob {entry['name']!r}", meta)

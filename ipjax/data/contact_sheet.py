@@ -63,7 +63,8 @@ def make_sheet(samples: list[Sample], out: str, scenes: dict | None = None) -> N
 
   cols = 7 + 3 + 1
   fig, axes = plt.subplots(len(samples), cols, figsize=(cols * 1.6, len(samples) * 1.75), squeeze=False)
-  fig.subplots_adjust(left=0.01, right=0.99, top=1 - 0.5 / len(samples), bottom=0.02, wspace=0.05, hspace=0.75)
+  fig.subplots_adjust(left=0.01, right=0.99, top=1 - 0.5 / len(samples), bottom=0.02, wspace=0.05,
+                      hspace=0.75)
   for r, s in enumerate(samples):
     row = axes[r]
     for ax in row:
@@ -80,7 +81,8 @@ def make_sheet(samples: list[Sample], out: str, scenes: dict | None = None) -> N
       row[c].set_title("start" if f == 0 else ("target" if f == n - 1 else f"context {f}"), fontsize=7)
     if s.instruction.get("point") is not None:
       x, y = s.instruction["point"]
-      row[0].plot([x], [y], "o", markersize=6, markerfacecolor="none", markeredgecolor="red", markeredgewidth=2)
+      row[0].plot([x], [y], "o", markersize=6, markerfacecolor="none", markeredgecolor="red",
+                  markeredgewidth=2)
     t = n - 1
     if s.depth is not None:
       row[7].imshow(s.depth[t], cmap="viridis")
@@ -100,7 +102,8 @@ def make_sheet(samples: list[Sample], out: str, scenes: dict | None = None) -> N
     vis = m.get("target_visible_in_start")
     head = f"{s.sample_id}  [{m.get('intent', '?')}/{m.get('template', '?')}"
     head += "" if vis is None else (", target visible at start" if vis else ", target hidden at start")
-    head += f", disambiguation: {m.get('disambiguation')}]" if m.get("disambiguation") not in (None, "none") else "]"
+    how = m.get("disambiguation")
+    head += f", disambiguation: {how}]" if how not in (None, "none") else "]"
     row[0].text(0, 1.25, f"{head}   {s.instruction_json()}", transform=row[0].transAxes, fontsize=8,
                 ha="left", va="bottom")
   fig.savefig(out, dpi=110)

@@ -28,7 +28,8 @@ class FloorPlan:
     z = occ.origin[2] + (np.arange(occ.grid.shape[2]) + 0.5) * v
     band = (z >= 0.05) & (z <= body_height)
     blocked = occ.grid[:, :, band].any(axis=2)
-    self.distance = distance_transform_edt(~blocked, sampling=v)  # [X, Y] metres to the nearest blocked column
+    # [X, Y] metres to the nearest blocked column.
+    self.distance = distance_transform_edt(~blocked, sampling=v)
     self.free = self.distance >= radius + v * math.sqrt(2) / 2
     self._graph = None
 

@@ -36,7 +36,8 @@ class ViewTemplate:
   intent: str
   texts: tuple[str, ...]  # with {obj}
   categories: tuple[str, ...] | None = None  # None: any category
-  azimuth: tuple[float, float] | None = None  # degrees from the object's front (ccw seen from above); None: any
+  # Degrees from the object's front (counter-clockwise seen from above); None: any direction.
+  azimuth: tuple[float, float] | None = None
   elevation: tuple[float, float] = (5.0, 30.0)  # degrees, camera above the look-at point
   distance: tuple[float, float] = (1.0, 1.5)  # multiples of the distance at which the object fills the view
   look_at: str = "centre"  # "centre" or "top" (centre of the top face)
@@ -55,7 +56,8 @@ TEMPLATES: tuple[ViewTemplate, ...] = (
         "look at the {obj}", "get a clear view of the {obj}", "center the {obj} in the view",
         "find the {obj} and look at it", "bring the {obj} into full view", "show the {obj}")),
     ViewTemplate("close_up", "object", (
-        "take a close look at the {obj}", "move close to the {obj} and inspect it", "get a close-up of the {obj}"),
+        "take a close look at the {obj}", "move close to the {obj} and inspect it",
+        "get a close-up of the {obj}"),
         distance=(0.6, 0.85)),
     ViewTemplate("front", "viewpoint", (
         "view the {obj} from the front", "look at the front of the {obj}", "face the {obj} head-on",
@@ -78,26 +80,30 @@ TEMPLATES: tuple[ViewTemplate, ...] = (
     ViewTemplate("sit", "functional", (
         "find out whether the {obj} is free to sit on", "check the seat of the {obj}"),
         categories=("chair", "sofa"), azimuth=(-35, 35), elevation=(20, 45), needs_front=True),
-    ViewTemplate("bed_made", "functional", ("check whether the {obj} is made", "inspect the sheets on the {obj}"),
+    ViewTemplate("bed_made", "functional", (
+        "check whether the {obj} is made", "inspect the sheets on the {obj}"),
                  categories=("bed",), azimuth=(-35, 35), elevation=(25, 50)),
     ViewTemplate("watch", "functional", ("watch the {obj}", "look at the screen of the {obj}"),
                  categories=("tv",), azimuth=(-20, 20), elevation=(-5, 12), distance=(1.1, 1.6)),
     ViewTemplate("fridge_door", "functional", (
         "check whether the door of the {obj} is closed", "look at the handles of the {obj}"),
         categories=("fridge",), azimuth=(-30, 30), elevation=(0, 20)),
-    ViewTemplate("cabinet_doors", "functional", ("check the doors of the {obj}", "look at the handles of the {obj}"),
+    ViewTemplate("cabinet_doors", "functional", (
+        "check the doors of the {obj}", "look at the handles of the {obj}"),
                  categories=("cabinet",), azimuth=(-30, 30), elevation=(10, 35)),
     ViewTemplate("read_books", "functional", (
         "read the titles of the books on the {obj}", "see which books are on the {obj}"),
         categories=("bookshelf",), azimuth=(-20, 20), elevation=(-5, 12), distance=(0.7, 1.0)),
-    ViewTemplate("lamp_on", "functional", ("check whether the {obj} is switched on", "look at the shade of the {obj}"),
+    ViewTemplate("lamp_on", "functional", (
+        "check whether the {obj} is switched on", "look at the shade of the {obj}"),
                  categories=("lamp",), elevation=(0, 20), look_at="top", distance=(0.8, 1.2)),
     ViewTemplate("water_plant", "functional", (
         "check whether the {obj} needs water", "inspect the leaves of the {obj}"),
         categories=("plant",), elevation=(25, 50), look_at="top"),
     ViewTemplate("window_out", "functional", ("look out of the {obj}", "check the view through the {obj}"),
                  categories=("window",), azimuth=(-25, 25), elevation=(-5, 10), distance=(0.9, 1.4)),
-    ViewTemplate("door_closed", "functional", ("check whether the {obj} is closed", "look at the handle of the {obj}"),
+    ViewTemplate("door_closed", "functional", (
+        "check whether the {obj} is closed", "look at the handle of the {obj}"),
                  categories=("door",), azimuth=(-25, 25), elevation=(0, 15)),
     ViewTemplate("bin_full", "functional", ("check whether the {obj} is full", "look into the {obj}"),
                  categories=("bin",), elevation=(45, 70), look_at="top", distance=(0.8, 1.2)),

@@ -112,18 +112,19 @@ class SampleKV:
       raise KVError(sample_id, f"text_k {self.text_k.shape} and text_v {self.text_v.shape} must both be "
                                "[L, T_text, kv_heads, head_dim]")
     if self.image_k.shape[0] != n or self.text_k.shape[0] != n:
-      raise KVError(sample_id, f"{n} layers {self.layers}, but arrays have {self.image_k.shape[0]} (image) and "
-                               f"{self.text_k.shape[0]} (text)")
+      raise KVError(sample_id, f"{n} layers {self.layers}, but arrays have {self.image_k.shape[0]} (image) "
+                               f"and {self.text_k.shape[0]} (text)")
     if self.image_k.shape[3:] != self.text_k.shape[2:]:
-      raise KVError(sample_id, f"image heads/dim {self.image_k.shape[3:]} differ from text {self.text_k.shape[2:]}")
+      raise KVError(sample_id, f"image heads/dim {self.image_k.shape[3:]} differ from text "
+                               f"{self.text_k.shape[2:]}")
     f, t = self.image_k.shape[1:3]
     if self.image_grid.shape != (f, 2):
       raise KVError(sample_id, f"image_grid shape {self.image_grid.shape}, expected ({f}, 2)")
     if np.any(self.image_grid != self.image_grid[:1]):
       raise KVError(sample_id, f"frames have different token grids {self.image_grid.tolist()}")
     if f and int(np.prod(self.image_grid[0])) != t:
-      raise KVError(sample_id, f"grid {self.image_grid[0].tolist()} has {int(np.prod(self.image_grid[0]))} tokens, "
-                               f"arrays have {t}")
+      raise KVError(sample_id, f"grid {self.image_grid[0].tolist()} has {int(np.prod(self.image_grid[0]))} "
+                               f"tokens, arrays have {t}")
     return self
 
 
@@ -156,7 +157,8 @@ def decode_kv(record: bytes, sample_id: str) -> SampleKV:
     return np.frombuffer(data, "<u2").reshape(shape).view(BF16)
 
   ishape, tshape = tuple(meta["image_shape"]), tuple(meta["text_shape"])
-  return SampleKV(layers=tuple(meta["layers"]), image_k=arr("image_k", ishape), image_v=arr("image_v", ishape),
+  return SampleKV(layers=tuple(meta["layers"]), image_k=arr("image_k", ishape),
+                  image_v=arr("image_v", ishape),
                   image_grid=np.asarray(meta["image_grid"], np.int32).reshape(ishape[1], 2),
                   text_k=arr("text_k", tshape), text_v=arr("text_v", tshape))
 
@@ -183,7 +185,8 @@ class KVWriter:
   write (from any writer) must agree.
   """
 
-  def __init__(self, kv_dir: str, shard_name: str, image_policy: str = "unspecified", extra: dict | None = None):
+  def __init__(self, kv_dir: str, shard_name: str, image_policy: str = "unspecified",
+               extra: dict | None = None):
     os.makedirs(kv_dir, exist_ok=True)
     self.kv_dir, self.shard_name = kv_dir, shard_name
     self.image_policy, self.extra = image_policy, dict(extra or {})
@@ -206,8 +209,8 @@ class KVWriter:
       self._first = (kv.layers, kv.kv_heads, kv.head_dim)
       self._checked = True
     elif (kv.layers, kv.kv_heads, kv.head_dim) != self._first:
-      raise KVError(sample_id, f"layers/kv_heads/head_dim {(kv.layers, kv.kv_heads, kv.head_dim)} differ from "
-                               f"this shard's {self._first}")
+      raise KVError(sample_id, f"layers/kv_heads/head_dim {(kv.layers, kv.kv_heads, kv.head_dim)} differ "
+                               f"from this shard's {self._first}")
     self._writer.write(record)
     self._index[sample_id] = len(self._index)
 

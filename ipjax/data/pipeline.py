@@ -60,7 +60,8 @@ H x W the resized size; padded observed frames sit after the valid ones and are 
   instruction_point   float32 [B, 2]          the instruction's 2D point, (x, y) in [0, 1] of the start view
   has_instruction_point bool [B]
   scale               float32 [B]             metres per normalised unit
-  crop_box            float32 [B, S, 4]       (y0, x0, y1, x1) of each observed frame in [0, 1] stored-frame coords
+  crop_box            float32 [B, S, 4]       (y0, x0, y1, x1) of each observed frame, [0, 1] stored-frame
+                                               coordinates
   example_mask        bool [B]                False for evaluation padding
   skipped             int32 [B]               bad samples replaced in this slot (on_error="skip")
   source, index       int32 [B]               which source directory and sample index
@@ -187,7 +188,7 @@ class DataConfig:
 
 def resize_rule(height: int, width: int, image_width: int = 518, patch_size: int = 14,
                 max_height: int | None = None) -> tuple[int, int]:
-  """(out_h, out_w) of a stored frame: width -> image_width, height rounded to patch_size, cropped to max_height."""
+  """(out_h, out_w): width -> image_width, height rounded to a patch_size multiple, at most max_height."""
   if height < 1 or width < 1:
     raise ValueError(f"empty frame {height}x{width}")
   max_height = image_width if max_height is None else max_height
@@ -195,7 +196,8 @@ def resize_rule(height: int, width: int, image_width: int = 518, patch_size: int
   return min(new_h, max_height), image_width
 
 
-def source_window(height: int, width: int, out_hw: tuple[int, int], zoom: float = 1.0) -> tuple[int, int, int, int]:
+def source_window(height: int, width: int, out_hw: tuple[int, int], zoom: float = 1.0
+                  ) -> tuple[int, int, int, int]:
   """Integer pixel window (y0, x0, y1, x1) of the stored frame that becomes the out_hw view.
 
   The rule scales the width to out_w; the rows kept are the centred ones that fill out_h at that
@@ -219,8 +221,9 @@ def _resize(img: np.ndarray, out_hw: tuple[int, int], nearest: bool) -> np.ndarr
     interp = cv2.INTER_NEAREST
   else:
     interp = cv2.INTER_AREA if out_h * out_w < h * w else cv2.INTER_CUBIC
-  if img.dtype == np.int32:  # cv2 cannot resize int32 masks with every method: go through float32 (exact < 2^24)
-    return cv2.resize(img.astype(np.float32), (out_w, out_h), interpolation=cv2.INTER_NEAREST).astype(np.int32)
+  if img.dtype == np.int32:  # cv2 does not resize int32 with every method: via float32 (exact below 2^24)
+    out = cv2.resize(img.astype(np.float32), (out_w, out_h), interpolation=cv2.INTER_NEAREST)
+    return out.astype(np.int32)
   return cv2.resize(img, (out_w, out_h), interpolation=interp)
 
 
@@ -229,7 +232,8 @@ def _resize(img: np.ndarray, out_hw: tuple[int, int], nearest: bool) -> np.ndarr
 def _jitter_params(cfg: DataConfig, rng: np.random.Generator) -> dict | None:
   if rng.random() >= cfg.p_jitter:
     return None
-  return {"b": 1 + rng.uniform(-cfg.brightness, cfg.brightness), "c": 1 + rng.uniform(-cfg.contrast, cfg.contrast),
+  return {"b": 1 + rng.uniform(-cfg.brightness, cfg.brightness),
+          "c": 1 + rng.uniform(-cfg.contrast, cfg.contrast),
           "s": 1 + rng.uniform(-cfg.saturation, cfg.saturation), "h": rng.uniform(-cfg.hue, cfg.hue),
           "gray": rng.random() < cfg.p_grayscale, "order": rng.permutation(4)}
 
@@ -275,8 +279,8 @@ def prepare(sample: Sample, cfg: DataConfig, rng: np.random.Generator, train: bo
   augment = train and cfg.augment
   if sample.num_observed > S:
     if cfg.extra_frames == "error":
-      raise SampleError(sid, "images", f"{sample.num_observed} observed frames, but the loader has max_frames = {S}"
-                                       " (set extra_frames='subsample' to drop context frames)")
+      raise SampleError(sid, "images", f"{sample.num_observed} observed frames, but the loader has "
+                                       f"max_frames = {S} (extra_frames='subsample' drops context frames)")
     sample, kv = _subsample_frames(sample, kv, S, rng if augment else None)
   n_obs = sample.num_observed
   h, w = sample.frame_size
@@ -425,7 +429,8 @@ def _pad_kv(sid: str, kv: SampleKV, n_obs: int, cfg: DataConfig) -> dict[str, np
   if cfg.kv_layers is not None and tuple(kv.layers) != tuple(cfg.kv_layers):
     raise KVError(sid, f"KV layers {kv.layers}, config kv_layers {tuple(cfg.kv_layers)}")
   if kv.num_image_tokens > cfg.max_image_tokens:
-    raise KVError(sid, f"{kv.num_image_tokens} image tokens per frame > max_image_tokens {cfg.max_image_tokens}")
+    raise KVError(sid, f"{kv.num_image_tokens} image tokens per frame > max_image_tokens "
+                       f"{cfg.max_image_tokens}")
   if kv.num_text_tokens > cfg.max_text_tokens:
     raise KVError(sid, f"{kv.num_text_tokens} instruction tokens > max_text_tokens {cfg.max_text_tokens}")
   n_l, ti, heads, dim = len(kv.layers), kv.num_image_tokens, kv.kv_heads, kv.head_dim
@@ -542,8 +547,8 @@ class Loader:
     heights = {}
     for s in self.cfg.sources:
       for fh, fw in records.read_manifest(s.path)["splits"].get(self.split, {}).get("frame_sizes", []):
-        heights.setdefault(resize_rule(fh, fw, self.cfg.image_width, self.cfg.patch_size, self.cfg.max_height),
-                           (s.path, fh, fw))
+        hw = resize_rule(fh, fw, self.cfg.image_width, self.cfg.patch_size, self.cfg.max_height)
+        heights.setdefault(hw, (s.path, fh, fw))
     if len(heights) > 1:
       raise ValueError("frames resize to different shapes, so they cannot share batches: "
                        + "; ".join(f"{p} {fh}x{fw} -> {hw[0]}x{hw[1]}" for hw, (p, fh, fw) in heights.items())
@@ -582,7 +587,7 @@ class Loader:
 
 
 def make_loader(config, split: str, host_index: int = 0, host_count: int = 1, seed: int = 0) -> Loader:
-  """The loader of `split` for this host (module docstring). `config`: DataConfig or a mapping of its fields."""
+  """The loader of `split` for this host (module docstring); `config`: DataConfig or a mapping."""
   return Loader(DataConfig.from_any(config), split, host_index, host_count, seed)
 
 

@@ -117,7 +117,8 @@ def decode(record: bytes, sample_id_hint: str | None = None, validate: bool = Tr
     raise SampleError(sid, "record", str(e)) from None
   sid = meta.get("sample_id") or sample_id_hint or "<unknown>"
   if meta.get("format_version") != FORMAT_VERSION:
-    raise SampleError(sid, "record", f"format version {meta.get('format_version')} (this code reads {FORMAT_VERSION})")
+    raise SampleError(sid, "record",
+                      f"format version {meta.get('format_version')} (this code reads {FORMAT_VERSION})")
   try:
     f, h, w = meta["num_frames"], meta["height"], meta["width"]
 
@@ -131,7 +132,8 @@ def decode(record: bytes, sample_id_hint: str | None = None, validate: bool = Tr
         if a is None:
           raise SampleError(sid, f"{name}[{i}]", "corrupt image (cannot be decoded)")
         if a.shape != shape or a.dtype != dtype:
-          raise SampleError(sid, f"{name}[{i}]", f"decoded to {a.shape} {a.dtype}, header says {shape} {dtype}")
+          raise SampleError(sid, f"{name}[{i}]",
+                            f"decoded to {a.shape} {a.dtype}, header says {shape} {dtype}")
         out.append(a)
       return np.stack(out)
 
@@ -248,10 +250,12 @@ def write_manifest(data_dir: str, generator: str, generator_version: str, extra:
         "shards": [{"file": s["file"], "num_samples": s["num_samples"]} for s in shards],
         "scenes": sorted({sc for s in shards for sc in s["scene_ids"]}),
         "frame_sizes": [list(fs) for fs in sorted({tuple(fs) for s in shards for fs in s["frame_sizes"]})],
-        "num_frames": {str(k): v for k, v in sorted(Counter(n for s in shards for n in s["num_frames"]).items())},
+        "num_frames": {str(k): v for k, v in
+                       sorted(Counter(n for s in shards for n in s["num_frames"]).items())},
     }
   manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "generator": generator,
-              "generator_version": generator_version, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+              "generator_version": generator_version,
+              "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
               "num_samples": sum(s["num_samples"] for s in splits.values()), "splits": splits,
               **(extra or {})}
   write_json_atomic(os.path.join(data_dir, MANIFEST), manifest)
@@ -261,7 +265,7 @@ def write_manifest(data_dir: str, generator: str, generator_version: str, extra:
 def read_manifest(data_dir: str) -> dict:
   path = os.path.join(data_dir, MANIFEST)
   if not os.path.exists(path):
-    raise FileNotFoundError(f"{data_dir}: no {MANIFEST} (not a data directory, or its writing did not finish)")
+    raise FileNotFoundError(f"{data_dir}: no {MANIFEST} (not a data directory, or writing it did not finish)")
   with open(path) as f:
     manifest = json.load(f)
   if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
@@ -322,7 +326,8 @@ class SampleSource:
       with open(index_path) as f:
         index = json.load(f)
       if index["num_samples"] != shard["num_samples"]:
-        raise ValueError(f"{index_path}: {index['num_samples']} samples, manifest says {shard['num_samples']}")
+        raise ValueError(f"{index_path}: {index['num_samples']} samples, manifest says "
+                         f"{shard['num_samples']}")
       paths.append(os.path.join(split_dir, shard["file"]))
       self._ids += index["sample_ids"]
       self._scenes += index["scene_ids"]
@@ -340,7 +345,8 @@ class SampleSource:
     try:
       return self._readers.read(shard, pos)
     except (OSError, RuntimeError, ValueError) as e:  # array_record raises on a damaged file
-      raise SampleError(self._ids[i], "record", f"cannot read from {self._readers.paths[shard]}: {e}") from None
+      raise SampleError(self._ids[i], "record",
+                        f"cannot read from {self._readers.paths[shard]}: {e}") from None
 
   def sample_id(self, i: int) -> str:
     return self._ids[i]

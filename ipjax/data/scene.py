@@ -18,8 +18,9 @@ occupied when it overlaps a primitive (its centre lies inside the primitive grow
 per axis, so thin parts such as 4 cm window panes are never missed) or when its centre lies outside
 the room's interior (a one-voxel shell of walls, floor and ceiling surrounds the interior). The
 surface of the occupied voxels therefore covers every rendered surface, at most one voxel outside it.
-`Scene.distance(points)` is the exact signed distance to the nearest solid, for collision checks. `Occupancy` carries the grid, its world
-origin and the voxel size, and answers clearance queries through a Euclidean distance transform.
+`Scene.distance(points)` is the exact signed distance to the nearest solid, for collision checks.
+`Occupancy` carries the grid, its world origin and the voxel size, and answers clearance queries
+through a Euclidean distance transform.
 
 Scenes round-trip through JSON (`to_json` / `from_json`, `save` / `load`); occupancy grids are
 stored as compressed `.npz` (bit-packed, no pickle).
@@ -265,11 +266,13 @@ class Scene:
   def from_json(cls, d: dict[str, Any]) -> "Scene":
     objects = []
     for o in d["objects"]:
-      prims = [Primitive(kind=p["kind"], center=tuple(p["center"]), params=tuple(p["params"]), rgb=tuple(p["rgb"]),
-                         texture=p["texture"], tex_scale=p["tex_scale"], tex_seed=p["tex_seed"])
+      prims = [Primitive(kind=p["kind"], center=tuple(p["center"]), params=tuple(p["params"]),
+                         rgb=tuple(p["rgb"]), texture=p["texture"], tex_scale=p["tex_scale"],
+                         tex_seed=p["tex_seed"])
                for p in o["primitives"]]
       objects.append(SceneObject(instance_id=o["instance_id"], category=o["category"], colour=o["colour"],
-                                 rgb=tuple(o["rgb"]), yaw=o["yaw"], primitives=prims, has_front=o["has_front"],
+                                 rgb=tuple(o["rgb"]), yaw=o["yaw"], primitives=prims,
+                                 has_front=o["has_front"],
                                  shape=o["shape"], support=o["support"], texture=o["texture"],
                                  tex_scale=o["tex_scale"], tex_seed=o["tex_seed"]))
     return cls(scene_id=d["scene_id"], size=tuple(d["size"]), objects=objects, light=tuple(d["light"]),
@@ -337,7 +340,7 @@ class Occupancy:
     return self._edt
 
   def clearance(self, points: np.ndarray) -> np.ndarray:
-    """Lower bound [...] on the distance (metres) from points [..., 3] to occupied voxels (0 outside the grid).
+    """Lower bound [...] on the distance (m) from points [..., 3] to occupied voxels (0 outside the grid).
 
     The distance between voxel centres minus a voxel diagonal: any point of the query's voxel to any
     point of an occupied one.

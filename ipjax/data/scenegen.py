@@ -19,8 +19,8 @@ import math
 
 import numpy as np
 
-from ipjax.data.scene import (FIRST_OBJECT_ID, STRUCTURE, TEX_CHECKER, TEX_NOISE, TEX_PLAIN, TEX_PLANKS, TEX_STRIPES,
-                              Primitive, Scene, SceneObject)
+from ipjax.data.scene import (FIRST_OBJECT_ID, STRUCTURE, TEX_CHECKER, TEX_NOISE, TEX_PLAIN, TEX_PLANKS,
+                              TEX_STRIPES, Primitive, Scene, SceneObject)
 
 COLOURS = {
     "red": (0.78, 0.15, 0.13), "green": (0.20, 0.58, 0.24), "blue": (0.16, 0.32, 0.76),
@@ -35,8 +35,9 @@ WALLS = [("beige", (0.86, 0.80, 0.68)), ("light grey", (0.80, 0.80, 0.80)), ("pa
 WALL_CATEGORIES = ("sofa", "bed", "cabinet", "bookshelf", "fridge", "tv", "desk")
 FREE_CATEGORIES = ("table", "chair", "lamp", "plant", "bin", "ball", "crate")
 # How likely each category is among the furniture of a room.
-WEIGHTS = {"table": 1.3, "chair": 2.2, "sofa": 0.8, "bed": 0.5, "cabinet": 1.0, "bookshelf": 0.8, "fridge": 0.4,
-           "tv": 0.6, "desk": 0.6, "lamp": 0.8, "plant": 1.0, "bin": 0.6, "ball": 0.6, "crate": 0.8}
+WEIGHTS = {"table": 1.3, "chair": 2.2, "sofa": 0.8, "bed": 0.5, "cabinet": 1.0, "bookshelf": 0.8,
+           "fridge": 0.4, "tv": 0.6, "desk": 0.6, "lamp": 0.8, "plant": 1.0, "bin": 0.6, "ball": 0.6,
+           "crate": 0.8}
 WALL_SIDES = ("wall_x0", "wall_x1", "wall_y0", "wall_y1")
 
 
@@ -116,7 +117,8 @@ def build(category: str, rng: np.random.Generator) -> tuple[_Builder, str, tuple
     b.box((-lx, -ly, 0.3), (-lx + 0.03, ly, h - 0.04), _shade(rgb, 0.7))
     top = h
   elif category == "chair":
-    colour, rgb = _pick_colour(rng, ["red", "blue", "green", "black", "white", "yellow", "orange", "brown", "teal"])
+    colour, rgb = _pick_colour(rng, ["red", "blue", "green", "black", "white", "yellow", "orange", "brown",
+                                     "teal"])
     s, hs = u(0.20, 0.25), u(0.43, 0.48)
     b.box((-s, -s, hs - 0.05), (s, s, hs), rgb, TEX_NOISE, 0.15)
     b.box((-s, -s, hs), (-s + 0.05, s, hs + u(0.38, 0.5)), rgb, TEX_NOISE, 0.15)
@@ -165,8 +167,8 @@ def build(category: str, rng: np.random.Generator) -> tuple[_Builder, str, tuple
         book = COLOURS[list(COLOURS)[int(rng.integers(len(COLOURS)))]]
         width = u(0.4, 0.95) * (2 * ly - 0.04)
         y0 = -ly + 0.02 + u(0, 2 * ly - 0.04 - width)
-        b.box((-lx + 0.03, y0, z + 0.03), (lx - 0.02, y0 + width, z + 0.03 + u(0.55, 0.85) * (h / rows - 0.03)),
-              book, TEX_STRIPES, 0.035)
+        top_z = z + 0.03 + u(0.55, 0.85) * (h / rows - 0.03)
+        b.box((-lx + 0.03, y0, z + 0.03), (lx - 0.02, y0 + width, top_z), book, TEX_STRIPES, 0.035)
     top = h
   elif category == "fridge":
     colour, rgb = _pick_colour(rng, ["white", "grey", "black"])
@@ -258,8 +260,8 @@ def make_scene(rng: np.random.Generator, scene_id: str, seed: int = 0) -> Scene:
     else:
       rgb, tex, scale, colour = wall[1], (TEX_STRIPES if rng.random() < 0.3 else TEX_NOISE), 0.35, wall[0]
     cat = "wall" if name.startswith("wall") else name
-    objects.append(SceneObject(instance_id=k + 1, category=cat, colour=colour, rgb=rgb, yaw=0.0, primitives=[],
-                               has_front=False, shape=name, texture=tex, tex_scale=scale,
+    objects.append(SceneObject(instance_id=k + 1, category=cat, colour=colour, rgb=rgb, yaw=0.0,
+                               primitives=[], has_front=False, shape=name, texture=tex, tex_scale=scale,
                                tex_seed=int(rng.integers(1 << 30))))
   next_id = FIRST_OBJECT_ID
   taken: list[tuple[np.ndarray, np.ndarray]] = []  # 2D footprints that block the floor
@@ -353,7 +355,10 @@ def make_scene(rng: np.random.Generator, scene_id: str, seed: int = 0) -> Scene:
         x, y = float(tc[0] + reach * math.cos(ang)), float(tc[1] + reach * math.sin(ang))
         yaw = ang + math.pi + float(rng.normal(0, 0.15))  # facing the table
       else:
-        yaw = float(rng.uniform(-math.pi, math.pi)) if rng.random() < 0.5 else math.pi / 2 * int(rng.integers(4))
+        if rng.random() < 0.5:
+          yaw = float(rng.uniform(-math.pi, math.pi))
+        else:
+          yaw = math.pi / 2 * int(rng.integers(4))
         x, y = float(rng.uniform(0.4, sx - 0.4)), float(rng.uniform(0.4, sy - 0.4))
       prims = b.place(x, y, 0.0, yaw)
       lo, hi = _footprint(prims)
@@ -383,10 +388,11 @@ def make_scene(rng: np.random.Generator, scene_id: str, seed: int = 0) -> Scene:
     if rng.random() < 0.45:
       b, colour, rgb, shape, has_front, _ = build("vase", rng)
       hlo, hhi = host.bounds()
-      x = float(rng.uniform(hlo[0] + 0.15, hhi[0] - 0.15)) if hhi[0] - hlo[0] > 0.3 else float((hlo[0] + hhi[0]) / 2)
-      y = float(rng.uniform(hlo[1] + 0.15, hhi[1] - 0.15)) if hhi[1] - hlo[1] > 0.3 else float((hlo[1] + hhi[1]) / 2)
+      x, y = (float(rng.uniform(hlo[a] + 0.15, hhi[a] - 0.15)) if hhi[a] - hlo[a] > 0.3
+              else float((hlo[a] + hhi[a]) / 2) for a in (0, 1))
       prims = b.place(x, y, top, 0.0)
-      objects.append(SceneObject(next_id, "vase", colour, rgb, 0.0, prims, has_front=False, support=host.instance_id))
+      objects.append(SceneObject(next_id, "vase", colour, rgb, 0.0, prims, has_front=False,
+                                 support=host.instance_id))
       next_id += 1
 
   light = (sx / 2 + float(rng.uniform(-0.5, 0.5)), sy / 2 + float(rng.uniform(-0.5, 0.5)), sz - 0.1)

@@ -32,7 +32,7 @@ MAX_CONTEXT = 5
 MIN_FRAMES = 2  # start + target
 MAX_FRAMES = 1 + MAX_CONTEXT + 1
 MAX_LABEL = 65535
-POINT_SCALE = 1000  # the instruction JSON gives the point in [0, 1000] relative coordinates (Qwen3-VL grounding)
+POINT_SCALE = 1000  # the instruction JSON's point is in [0, 1000] relative coordinates (Qwen3-VL grounding)
 
 
 class SampleError(ValueError):
@@ -113,7 +113,7 @@ class Sample:
     return json.dumps(out, separators=(",", ":"), ensure_ascii=False)
 
   def validate(self) -> "Sample":
-    """Checks every field; raises SampleError(sample_id, field, message) on the first problem. Returns self."""
+    """Checks every field; raises SampleError(sample_id, field, message) at the first problem."""
     sid = self.sample_id if isinstance(self.sample_id, str) else repr(self.sample_id)
 
     def fail(field, message):
@@ -211,7 +211,9 @@ def _is_numeric_seq(x) -> bool:
 
 
 def _float_array(x, field, shape, fail) -> np.ndarray:
-  if not isinstance(x, np.ndarray) or not (np.issubdtype(x.dtype, np.floating) or np.issubdtype(x.dtype, np.integer)):
+  numeric = isinstance(x, np.ndarray) and (np.issubdtype(x.dtype, np.floating)
+                                           or np.issubdtype(x.dtype, np.integer))
+  if not numeric:
     fail(field, f"must be a numeric numpy array, got {getattr(x, 'dtype', type(x).__name__)}")
   if x.shape != tuple(shape):
     fail(field, f"shape must be {list(shape)}, got {list(x.shape)}")

@@ -153,7 +153,10 @@ def _target_pose(ctx: _Context, target: SceneObject, tpl: ins.ViewTemplate, k: n
   tid = target.instance_id
   for _ in range(ctx.cfg.max_tries):
     dist = max(radius + 0.3, fill * float(rng.uniform(*tpl.distance)))
-    az = target.yaw + math.radians(float(rng.uniform(*tpl.azimuth))) if tpl.azimuth else float(rng.uniform(0, 2 * math.pi))
+    if tpl.azimuth:
+      az = target.yaw + math.radians(float(rng.uniform(*tpl.azimuth)))
+    else:
+      az = float(rng.uniform(0, 2 * math.pi))
     el = math.radians(float(rng.uniform(*tpl.elevation)))
     eye = look + dist * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
     if not ctx.collision_free(eye):
@@ -364,7 +367,8 @@ def main(argv=None) -> int:
   p.add_argument("--val-frac", type=float, default=0.1)
   p.add_argument("--test-frac", type=float, default=0.1)
   p.add_argument("--max-context", type=int, default=MAX_CONTEXT)
-  p.add_argument("--p-hidden", type=float, default=0.3, help="share of samples with the target hidden at start")
+  p.add_argument("--p-hidden", type=float, default=0.3,
+                 help="share of samples whose target is hidden at the start")
   p.add_argument("--scenes-per-shard", type=int, default=16)
   p.add_argument("--image-format", choices=("png", "jpeg"), default="png")
   p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)))
