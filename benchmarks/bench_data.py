@@ -56,7 +56,8 @@ def bench_generator(width: int, scenes: int) -> dict:
   for _ in range(reps):
     render(scene, s.cam_to_world[-1], s.intrinsics[-1], s.frame_size)
   render_ms = (time.perf_counter() - t1) / reps * 1e3
-  return {"what": f"generator {width}x{width * 3 // 4}", "samples": n, "frames": frames, "seconds": round(dt, 2),
+  return {"what": f"generator {width}x{width * 3 // 4}", "samples": n, "frames": frames,
+          "seconds": round(dt, 2),
           "samples_per_s_per_core": round(n / dt, 2), "render_ms_per_frame": round(render_ms, 1)}
 
 
@@ -78,7 +79,8 @@ def write_kv(data_dir: str, kv_dir: str, layers, heads: int, dim: int, grid, tex
       w.write(s.sample_id, SampleKV(
           layers=layers, image_k=rng.normal(size=(len(layers), f, t, heads, dim)).astype(np.float32),
           image_v=rng.normal(size=(len(layers), f, t, heads, dim)).astype(np.float32),
-          image_grid=np.tile(grid, (f, 1)), text_k=rng.normal(size=(len(layers), text, heads, dim)).astype(np.float32),
+          image_grid=np.tile(grid, (f, 1)),
+          text_k=rng.normal(size=(len(layers), text, heads, dim)).astype(np.float32),
           text_v=rng.normal(size=(len(layers), text, heads, dim)).astype(np.float32)))
 
 
@@ -108,10 +110,12 @@ def bench_train_step(batch: dict, reps: int = 5) -> dict:
 
   model = IPerceive(IPerceiveConfig.tiny(), rngs=nnx.Rngs(0))
   inputs = {
-      "images": jnp.asarray(batch["images"], jnp.float32) / 255.0, "frame_mask": jnp.asarray(batch["frame_mask"]),
+      "images": jnp.asarray(batch["images"], jnp.float32) / 255.0,
+      "frame_mask": jnp.asarray(batch["frame_mask"]),
       "target": jnp.asarray(batch["pose_enc"][:, -1]),
       "kv": {"image_k": jnp.asarray(batch["kv_image_k"]), "image_v": jnp.asarray(batch["kv_image_v"]),
-             "image_valid": jnp.asarray(batch["kv_image_mask"]), "image_grid": jnp.asarray(batch["kv_image_grid"]),
+             "image_valid": jnp.asarray(batch["kv_image_mask"]),
+             "image_grid": jnp.asarray(batch["kv_image_grid"]),
              "text_k": jnp.asarray(batch["kv_text_k"]), "text_v": jnp.asarray(batch["kv_text_v"]),
              "text_valid": jnp.asarray(batch["kv_text_mask"])}}
 
@@ -127,7 +131,8 @@ def bench_train_step(batch: dict, reps: int = 5) -> dict:
   for _ in range(reps):
     jax.block_until_ready(step(model, inputs))
   dt = (time.perf_counter() - t1) / reps
-  return {"what": "IPerceive.tiny fwd+bwd", "batch": int(batch["images"].shape[0]), "compile_s": round(compile_s, 1),
+  return {"what": "IPerceive.tiny fwd+bwd", "batch": int(batch["images"].shape[0]),
+          "compile_s": round(compile_s, 1),
           "step_s": round(dt, 3), "steps_per_s": round(1 / dt, 2)}
 
 
@@ -150,7 +155,8 @@ def main() -> None:
                       max_text_tokens=256, num_workers=0)
     row, first = bench_loader("tiny config", tiny, a.batches)
     loaders.append(row)
-    loaders.append(bench_loader("tiny config", DataConfig(**{**tiny.__dict__, "num_workers": 2}), a.batches)[0])
+    tiny2 = DataConfig(**{**tiny.__dict__, "num_workers": 2})
+    loaders.append(bench_loader("tiny config", tiny2, a.batches)[0])
     write_kv(data, full_kv, (8, 15, 23, 35), 8, 128, (12, 16), 48)
     full = DataConfig(sources=(Source(data, kv=full_kv),), batch_size=8, image_width=518, load_kv=True,
                       max_image_tokens=192, max_text_tokens=64, num_workers=2)

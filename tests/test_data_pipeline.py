@@ -18,8 +18,9 @@ S = 6
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory):
   d = str(tmp_path_factory.mktemp("synth"))
-  rc = synthetic.main(["--out", d, "--scenes", "5", "--samples-per-scene", "3", "--width", "32", "--height", "24",
-                       "--workers", "1", "--val-frac", "0.2", "--test-frac", "0", "--seed", "0"])
+  rc = synthetic.main(["--out", d, "--scenes", "5", "--samples-per-scene", "3", "--width", "32",
+                       "--height", "24", "--workers", "1", "--val-frac", "0.2", "--test-frac", "0",
+                       "--seed", "0"])
   assert rc == 0
   return d
 
@@ -58,9 +59,11 @@ def test_batch_keys_shapes_and_masks(data_dir):
   expect = {
       "images": ((B, S, H, W, 3), np.uint8), "frame_mask": ((B, S), bool), "num_observed": ((B,), np.int32),
       "target_image": ((B, H, W, 3), np.uint8), "extrinsics": ((B, T, 3, 4), np.float32),
-      "intrinsics": ((B, T, 3, 3), np.float32), "pose_enc": ((B, T, 9), np.float32), "pose_mask": ((B, T), bool),
+      "intrinsics": ((B, T, 3, 3), np.float32), "pose_enc": ((B, T, 9), np.float32),
+      "pose_mask": ((B, T), bool),
       "depth": ((B, T, H, W), np.float32), "depth_mask": ((B, T, H, W), bool),
-      "target_mask": ((B, T, H, W), bool), "target_visible": ((B, T), bool), "target_point": ((B, T, 2), np.float32),
+      "target_mask": ((B, T, H, W), bool), "target_visible": ((B, T), bool),
+      "target_point": ((B, T, 2), np.float32),
       "has_target_mask": ((B,), bool), "instruction_point": ((B, 2), np.float32),
       "has_instruction_point": ((B,), bool), "scale": ((B,), np.float32), "crop_box": ((B, S, 4), np.float32),
       "example_mask": ((B,), bool), "skipped": ((B,), np.int32), "source": ((B,), np.int32),
@@ -77,10 +80,12 @@ def test_batch_keys_shapes_and_masks(data_dir):
   for b in range(B):
     assert not batch["images"][b, n[b]:].any() and batch["images"][b, :n[b]].any()
     assert not batch["depth"][b, n[b]:S].any() and batch["depth_mask"][b, :n[b]].all()
-    np.testing.assert_array_equal(batch["extrinsics"][b, n[b]:S], np.broadcast_to(np.eye(4)[:3], (S - n[b], 3, 4)))
+    np.testing.assert_array_equal(batch["extrinsics"][b, n[b]:S],
+                                  np.broadcast_to(np.eye(4)[:3], (S - n[b], 3, 4)))
   # The start camera is the world: identity pose, encoding [0, 0, 0, 0, 0, 0, 1, fov_h, fov_w].
   np.testing.assert_allclose(batch["extrinsics"][:, 0], np.broadcast_to(np.eye(4)[:3], (B, 3, 4)), atol=1e-6)
-  np.testing.assert_allclose(batch["pose_enc"][:, 0, :7], np.broadcast_to([0, 0, 0, 0, 0, 0, 1], (B, 7)), atol=1e-6)
+  np.testing.assert_allclose(batch["pose_enc"][:, 0, :7], np.broadcast_to([0, 0, 0, 0, 0, 0, 1], (B, 7)),
+                             atol=1e-6)
   k = batch["intrinsics"][:, S]
   np.testing.assert_allclose(batch["pose_enc"][:, S, 7], 2 * np.arctan(H / 2 / k[:, 1, 1]), rtol=1e-6)
   np.testing.assert_allclose(batch["pose_enc"][:, S, 8], 2 * np.arctan(W / 2 / k[:, 0, 0]), rtol=1e-6)
@@ -124,7 +129,8 @@ def test_normalisation_and_intrinsics_are_consistent(data_dir):
 
 
 def test_instruction_point_lands_on_the_target(data_dir):
-  with make_loader(cfg(data_dir, shuffle=False, repeat=False, augment=False, batch_size=4), "train") as loader:
+  c = cfg(data_dir, shuffle=False, repeat=False, augment=False, batch_size=4)
+  with make_loader(c, "train") as loader:
     batches = list(loader)
   n_points = 0
   for batch in batches:
@@ -158,7 +164,8 @@ def test_deterministic_and_seeded(data_dir):
   assert sorted(ia) == sorted(records.open_split(data_dir, "train")._ids)
 
 
-@pytest.mark.parametrize("workers", [0, pytest.param(2, marks=pytest.mark.slow)])  # worker start-up takes ~10 s
+# Worker start-up takes ~10 s, so the multi-worker case is slow.
+@pytest.mark.parametrize("workers", [0, pytest.param(2, marks=pytest.mark.slow)])
 def test_resume_exactly(data_dir, workers):
   c = cfg(data_dir, num_workers=workers)
   with make_loader(c, "train", seed=1) as loader:
@@ -181,7 +188,8 @@ def test_resume_exactly(data_dir, workers):
 def test_host_slices_cover_the_split_once(data_dir):
   seen = []
   for host in range(2):
-    with make_loader(cfg(data_dir, repeat=False, augment=False, batch_size=4), "train", host, 2, seed=0) as ld:
+    c = cfg(data_dir, repeat=False, augment=False, batch_size=4)
+    with make_loader(c, "train", host, 2, seed=0) as ld:
       batches = list(ld)
       assert len(batches) == ld.num_batches == 2  # 6 samples per host -> 2 batches of 4, the last padded
     valid = [i for b in batches for i, m in zip(b["sample_id"], b["example_mask"]) if m]
@@ -241,7 +249,8 @@ def test_world_points_option(data_dir):
   with make_loader(cfg(data_dir, world_points=True, shuffle=False), "train") as loader:
     batch = next(loader)
   ref = geometry.unproject_depth(batch["depth"].astype(np.float64), batch["extrinsics"], batch["intrinsics"])
-  np.testing.assert_allclose(batch["world_points"], ref * batch["depth_mask"][..., None], rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(batch["world_points"], ref * batch["depth_mask"][..., None], rtol=1e-5,
+                             atol=1e-5)
 
 
 def write_kv(data_dir, kv_dir, text_tokens=lambda i: 3 + i % 4, skip=()):
@@ -254,7 +263,8 @@ def write_kv(data_dir, kv_dir, text_tokens=lambda i: 3 + i % 4, skip=()):
       if s.sample_id in skip:
         continue
       f, t = s.num_observed, text_tokens(i)
-      kv = SampleKV(layers=(1, 3), image_k=rng.normal(size=(2, f, 6, 2, 4)), image_v=rng.normal(size=(2, f, 6, 2, 4)),
+      kv = SampleKV(layers=(1, 3), image_k=rng.normal(size=(2, f, 6, 2, 4)),
+                    image_v=rng.normal(size=(2, f, 6, 2, 4)),
                     image_grid=np.tile([2, 3], (f, 1)), text_k=rng.normal(size=(2, t, 2, 4)),
                     text_v=rng.normal(size=(2, t, 2, 4)))
       w.write(s.sample_id, kv)
@@ -265,8 +275,8 @@ def write_kv(data_dir, kv_dir, text_tokens=lambda i: 3 + i % 4, skip=()):
 def test_kv_padding(data_dir, tmp_path):
   kv_dir = str(tmp_path / "kv")
   kvs = write_kv(data_dir, kv_dir)
-  c = cfg(data_dir, sources=(Source(data_dir, kv=kv_dir),), load_kv=True, kv_layers=(1, 3), max_image_tokens=8,
-          max_text_tokens=10)
+  c = cfg(data_dir, sources=(Source(data_dir, kv=kv_dir),), load_kv=True, kv_layers=(1, 3),
+          max_image_tokens=8, max_text_tokens=10)
   with make_loader(c, "train", seed=0) as loader:
     batch = next(loader)
   assert batch["kv_image_k"].shape == (3, 2, S, 8, 2, 4) and batch["kv_text_v"].shape == (3, 2, 10, 2, 4)
@@ -274,7 +284,8 @@ def test_kv_padding(data_dir, tmp_path):
   for b, sid in enumerate(batch["sample_id"]):
     kv, n = kvs[sid], int(batch["num_observed"][b])
     t = kv.num_text_tokens
-    np.testing.assert_array_equal(batch["kv_image_k"][b, :, :n, :6].view(np.uint16), kv.image_k.view(np.uint16))
+    np.testing.assert_array_equal(batch["kv_image_k"][b, :, :n, :6].view(np.uint16),
+                                  kv.image_k.view(np.uint16))
     np.testing.assert_array_equal(batch["kv_text_v"][b, :, :t].view(np.uint16), kv.text_v.view(np.uint16))
     assert not batch["kv_image_k"][b, :, n:].view(np.uint16).any() and not batch["kv_text_v"][b, :, t:].any()
     np.testing.assert_array_equal(batch["kv_image_mask"][b], (np.arange(S)[:, None] < n) & (np.arange(8) < 6))
@@ -292,8 +303,8 @@ def test_missing_kv_entry_names_the_sample(data_dir, tmp_path):
   kv_dir = str(tmp_path / "kv")
   victim = records.open_split(data_dir, "train").sample_id(5)
   write_kv(data_dir, kv_dir, skip={victim})
-  c = cfg(data_dir, sources=(Source(data_dir, kv=kv_dir),), load_kv=True, max_image_tokens=8, max_text_tokens=10,
-          shuffle=False)
+  c = cfg(data_dir, sources=(Source(data_dir, kv=kv_dir),), load_kv=True, max_image_tokens=8,
+          max_text_tokens=10, shuffle=False)
   with pytest.raises(KVError, match=f"sample '{victim}'.*no KV entry"):
     with make_loader(c, "train") as loader:
       take(loader, 2)
@@ -315,7 +326,8 @@ def corrupt_copy(data_dir, dst, bad_index=4, how="truncate"):
     w.write(rec)
   w.close()
   records.write_json_atomic(os.path.join(dst, "train", "x.json"), {
-      "format": records.FORMAT, "format_version": records.FORMAT_VERSION, "split": "train", "file": "x.array_record",
+      "format": records.FORMAT, "format_version": records.FORMAT_VERSION, "split": "train",
+      "file": "x.array_record",
       "num_samples": len(src), "sample_ids": src._ids, "scene_ids": src._scenes, "num_frames": [3] * len(src),
       "frame_sizes": [[24, 32]] * len(src)})
   records.write_manifest(dst, "test", "0")
@@ -369,12 +381,13 @@ def test_bad_configs(data_dir, tmp_path):
     cfg(data_dir, image_width=50)
   with pytest.raises(ValueError, match="unknown data config fields"):
     DataConfig.from_any({"sources": [data_dir], "batch_sise": 2})
-  assert DataConfig.from_any({"sources": [{"path": data_dir, "weight": 2.0}], "batch_size": 2}).sources[0].weight == 2
+  parsed = DataConfig.from_any({"sources": [{"path": data_dir, "weight": 2.0}], "batch_size": 2})
+  assert parsed.sources[0].weight == 2
   with pytest.raises(KeyError, match="no split 'test'"):
     make_loader(cfg(data_dir), "test")
   # Sources whose frames resize to different heights cannot be batched together.
   other = str(tmp_path / "tall")
-  assert synthetic.main(["--out", other, "--scenes", "1", "--samples-per-scene", "1", "--width", "32", "--height",
-                         "32", "--workers", "1", "--val-frac", "0", "--test-frac", "0"]) == 0
+  assert synthetic.main(["--out", other, "--scenes", "1", "--samples-per-scene", "1", "--width", "32",
+                         "--height", "32", "--workers", "1", "--val-frac", "0", "--test-frac", "0"]) == 0
   with pytest.raises(ValueError, match="different shapes"):
     make_loader(cfg(data_dir, sources=(Source(data_dir), Source(other))), "train")

@@ -15,8 +15,8 @@ from test_data_schema import make_sample
 
 
 def assert_same_sample(a, b, depth_atol=5.01e-4):
-  assert (a.sample_id, a.scene_id, a.target_object_id, a.meta) == (b.sample_id, b.scene_id, b.target_object_id,
-                                                                    b.meta)
+  fields = ("sample_id", "scene_id", "target_object_id", "meta")
+  assert [getattr(a, f) for f in fields] == [getattr(b, f) for f in fields]
   np.testing.assert_array_equal(a.images, b.images)
   np.testing.assert_array_equal(a.cam_to_world, b.cam_to_world)  # exact: floats go through JSON repr
   np.testing.assert_array_equal(a.intrinsics, b.intrinsics)
@@ -43,7 +43,8 @@ def test_encode_decode_round_trip():
 
 def test_jpeg_is_close_and_depth_range():
   s = make_sample(dense=True)
-  s.images = np.broadcast_to(np.linspace(0, 255, 32, dtype=np.uint8)[None, None, :, None], s.images.shape).copy()
+  ramp = np.linspace(0, 255, 32, dtype=np.uint8)[None, None, :, None]
+  s.images = np.broadcast_to(ramp, s.images.shape).copy()
   s.depth[0, 0, 0] = 70.0  # beyond the 16-bit millimetre range: stored as unknown
   out = records.decode(records.encode(s, image_format="jpeg", jpeg_quality=95))
   assert np.abs(out.images.astype(int) - s.images).mean() < 2.0

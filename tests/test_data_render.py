@@ -16,8 +16,9 @@ ROOM = (5.0, 4.0, 2.8)
 
 
 def room_objects():
-  return [SceneObject(k + 1, "wall" if n.startswith("wall") else n, "", (0.8, 0.8, 0.8), 0.0, [], has_front=False,
-                      shape=n) for k, n in enumerate(("floor", "ceiling", "wall_x0", "wall_x1", "wall_y0", "wall_y1"))]
+  names = ("floor", "ceiling", "wall_x0", "wall_x1", "wall_y0", "wall_y1")
+  return [SceneObject(k + 1, "wall" if n.startswith("wall") else n, "", (0.8, 0.8, 0.8), 0.0, [],
+                      has_front=False, shape=n) for k, n in enumerate(names)]
 
 
 def make_test_scene(extra=()):
@@ -25,7 +26,8 @@ def make_test_scene(extra=()):
       SceneObject(7, "crate", "red", (0.8, 0.1, 0.1), 0.5,
                   [Primitive("box", (3.0, 1.2, 0.4), (0.3, 0.2, 0.4, 0.5), (0.8, 0.1, 0.1))]),
       SceneObject(8, "bin", "blue", (0.1, 0.1, 0.8), 0.0,
-                  [Primitive("cylinder", (2.5, 2.6, 0.5), (0.25, 0.0, 1.0), (0.1, 0.1, 0.8))], has_front=False),
+                  [Primitive("cylinder", (2.5, 2.6, 0.5), (0.25, 0.0, 1.0), (0.1, 0.1, 0.8))],
+                  has_front=False),
       SceneObject(9, "ball", "green", (0.1, 0.8, 0.1), 0.0,
                   [Primitive("sphere", (3.6, 2.2, 1.3), (0.3,), (0.1, 0.8, 0.1))], has_front=False),
       *extra]
@@ -55,7 +57,8 @@ def marched_depth(scene, c2w, k, hw, step=0.002, t_max=8.0):
   return out
 
 
-@pytest.mark.parametrize("eye, target", [((0.5, 0.5, 1.5), (3.0, 2.0, 0.6)), ((4.6, 3.7, 2.2), (2.6, 1.8, 0.5)),
+@pytest.mark.parametrize("eye, target", [((0.5, 0.5, 1.5), (3.0, 2.0, 0.6)),
+                                         ((4.6, 3.7, 2.2), (2.6, 1.8, 0.5)),
                                          ((1.0, 3.5, 0.4), (3.5, 1.5, 1.2))])
 def test_depth_matches_ray_marching(eye, target):
   scene = make_test_scene()
@@ -96,9 +99,9 @@ def test_box_depth_is_exact_ray_plane_distance():
 
 
 def test_planar_depth_of_walls_and_spheres():
-  scene = Scene("t", ROOM, room_objects() + [SceneObject(7, "ball", "red", (1, 0, 0), 0.0,
-                                                         [Primitive("sphere", (4.0, 2.0, 1.4), (0.5,), (1, 0, 0))])],
-                light=(2.5, 2.0, 2.7))
+  sphere = Primitive("sphere", (4.0, 2.0, 1.4), (0.5,), (1, 0, 0))
+  ball = SceneObject(7, "ball", "red", (1, 0, 0), 0.0, [sphere])
+  scene = Scene("t", ROOM, room_objects() + [ball], light=(2.5, 2.0, 2.7))
   hw = (25, 33)
   # Facing the x1 wall head-on from x = 1: planar depth 4 everywhere on the wall.
   c2w, k = camera((1.0, 1.0, 1.0), (2.0, 1.0, 1.0), hw, fov=50)

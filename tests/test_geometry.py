@@ -44,7 +44,8 @@ def test_quat_mat_round_trips():
   q = rng.normal(size=(1000, 4))
   q = g.standardize_quat(q / np.linalg.norm(q, axis=-1, keepdims=True))
   rot = g.quat_to_mat(q)
-  np.testing.assert_allclose(rot @ np.swapaxes(rot, -1, -2), np.broadcast_to(np.eye(3), rot.shape), atol=1e-13)
+  eye = np.broadcast_to(np.eye(3), rot.shape)
+  np.testing.assert_allclose(rot @ np.swapaxes(rot, -1, -2), eye, atol=1e-13)
   np.testing.assert_allclose(np.linalg.det(rot), 1.0, atol=1e-13)
   np.testing.assert_allclose(g.mat_to_quat(rot), q, atol=1e-12)
   rot2 = random_rotations(rng, 1000)
@@ -80,7 +81,8 @@ def test_known_rotations():
 def test_quat_multiply_is_matrix_product():
   rng = np.random.default_rng(4)
   a, b = rng.normal(size=(2, 100, 4))
-  np.testing.assert_allclose(g.quat_to_mat(g.quat_multiply(a, b)), g.quat_to_mat(a) @ g.quat_to_mat(b), atol=1e-12)
+  np.testing.assert_allclose(g.quat_to_mat(g.quat_multiply(a, b)), g.quat_to_mat(a) @ g.quat_to_mat(b),
+                             atol=1e-12)
 
 
 def test_rigid_inverse_and_centres():
@@ -128,8 +130,8 @@ def test_pose_encoding_round_trip():
   np.testing.assert_allclose(k2, k, rtol=1e-12, atol=1e-10)
   np.testing.assert_allclose(g.extri_intri_to_pose_encoding(e2, k2, (h, w)), enc, atol=1e-12)
   # Decoding puts the principal point at the centre whatever the input had.
-  _, k3 = g.pose_encoding_to_extri_intri(g.extri_intri_to_pose_encoding(e, g.intrinsics_matrix(fx, fy, 3.0, 7.0),
-                                                                        (h, w)), (h, w))
+  off_centre = g.intrinsics_matrix(fx, fy, 3.0, 7.0)
+  _, k3 = g.pose_encoding_to_extri_intri(g.extri_intri_to_pose_encoding(e, off_centre, (h, w)), (h, w))
   np.testing.assert_allclose(k3[:, :2, 2], np.broadcast_to([w / 2, h / 2], (n, 2)), atol=0)
   with pytest.raises(ValueError):
     g.pose_encoding_to_extri_intri(np.zeros((2, 8)), (h, w))
@@ -152,7 +154,8 @@ def test_rotation_angle_matches_constructed_angle():
   keep = angle < 3.0  # arccos loses precision right at pi
   np.testing.assert_allclose(2 * np.arccos(np.clip(dot, 0, 1))[keep], angle[keep], atol=1e-7)
   # Same angle whether c2w or w2c rotations are compared.
-  np.testing.assert_allclose(g.rotation_angle(r1.transpose(0, 2, 1), r2.transpose(0, 2, 1)), angle, atol=1e-12)
+  np.testing.assert_allclose(g.rotation_angle(r1.transpose(0, 2, 1), r2.transpose(0, 2, 1)), angle,
+                             atol=1e-12)
 
 
 def test_small_angles_in_float32():
@@ -178,11 +181,11 @@ def test_relative_poses():
   # Relative geometry is invariant: the angle and distance between cameras 1 and 2 do not change.
   np.testing.assert_allclose(g.rotation_angle(rel[:, 1, :, :3], rel[:, 2, :, :3]),
                              g.rotation_angle(e[:, 1, :, :3], e[:, 2, :, :3]), atol=1e-12)
-  np.testing.assert_allclose(g.translation_distance(rel[:, 1], rel[:, 2]), g.translation_distance(e[:, 1], e[:, 2]),
-                             atol=1e-12)
+  np.testing.assert_allclose(g.translation_distance(rel[:, 1], rel[:, 2]),
+                             g.translation_distance(e[:, 1], e[:, 2]), atol=1e-12)
   # Reference camera 2: camera 2 is the identity.
-  np.testing.assert_allclose(g.relative_extrinsics(e, ref_index=2)[:, 2], np.broadcast_to(np.eye(4)[:3], (3, 3, 4)),
-                             atol=1e-12)
+  np.testing.assert_allclose(g.relative_extrinsics(e, ref_index=2)[:, 2],
+                             np.broadcast_to(np.eye(4)[:3], (3, 3, 4)), atol=1e-12)
 
 
 def test_look_at():
@@ -220,7 +223,8 @@ def test_jax_jit_matches_numpy():
   assert all(isinstance(o, jax.Array) and o.dtype == jnp.float32 for o in outs_j)
   enc = g.extri_intri_to_pose_encoding(e, k, hw)
   e2, k2 = g.pose_encoding_to_extri_intri(enc, hw)
-  outs_n = (enc, e2, k2, g.extrinsics_to_cam_to_world(e2), g.camera_centers(e2), g.relative_extrinsics(e2[None])[0])
+  outs_n = (enc, e2, k2, g.extrinsics_to_cam_to_world(e2), g.camera_centers(e2),
+            g.relative_extrinsics(e2[None])[0])
   for oj, on in zip(outs_j, outs_n):
     np.testing.assert_allclose(np.asarray(oj), on, rtol=2e-5, atol=2e-4)
 
@@ -229,7 +233,8 @@ def test_jax_gradients_are_finite_at_identity():
   def loss(q):
     return jnp.sum(g.mat_to_quat(g.quat_to_mat(q))) + g.rotation_angle(jnp.eye(3), g.quat_to_mat(q))
 
-  for q in (jnp.array([0.0, 0.0, 0.0, 1.0]), jnp.array([1.0, 0.0, 0.0, 0.0]), jnp.array([0.1, -0.2, 0.3, 0.9])):
+  for q in ([0.0, 0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 0.0], [0.1, -0.2, 0.3, 0.9]):
+    q = jnp.array(q)
     grad = jax.jit(jax.grad(loss))(q)
     assert np.all(np.isfinite(np.asarray(grad))), (q, grad)
   # The angle's gradient away from identity is the analytic one: d(angle)/d(theta) = 1 along the axis.
