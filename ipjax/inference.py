@@ -1,0 +1,526 @@
+"""Running a trained I-Perceive model: loading a checkpoint, preprocessing, VLM KV, one forward pass.
+
+    model, cfg = load_model("runs/tiny/model")
+    predictor = Predictor.from_checkpoint("runs/tiny/model", vlm_path="data/tiny_vlm")
+    [pred] = predictor.predict([Request(images=[start, ctx], instruction="look at the red chair")])
+    pred.cam_to_world          # [4, 4] target camera-to-world in the start camera's frame
+
+A checkpoint directory is what `convert.iperceive.save_checkpoint` writes (the trainer writes one to
+WORKDIR/model): an Orbax parameter checkpoint plus `model_config.json`. How images are prepared must
+match training, so the preprocessing settings (`InferenceSettings`: the geometric image width and the
+VLM's token budget per frame) are read from, in order: `inference.json` in the checkpoint directory
+(`write_settings`), the trainer's resolved `config.json` in its parent (WORKDIR/config.json), else
+the paper's defaults (518 px, 64-256 VLM tokens); command-line flags override them.
+
+Every request goes through the loader's own per-sample transform (`ipjax.data.pipeline.prepare`)
+and the trainer's batch adapter (`ipjax.train.model_inputs`), so inference sees exactly what
+training saw: the resize rule (width -> image_width, height rounded to the patch size and
+centre-cropped to max_height), the instruction as `Sample.instruction_json()` (the 2D point in 0-1000
+coordinates), the VLM prompt and KV layout of the offline precompute (`ipjax.vlm.hf_kv`). A request
+becomes a `Sample` whose target slot holds a copy of the start image as a placeholder: the target is
+supervision only and never reaches the model.
+
+Outputs: the model predicts the target camera as a world-to-camera pose encoding with the start
+camera as the world, in normalised units (training divides translations by the scene scale). A
+`Prediction` holds the camera-to-world pose in the start camera's frame; translations are metres
+when the request gives a start-frame depth map (metres per model unit = the median ratio of the
+given depth to the model's predicted start-frame depth) and the model's units otherwise; with a
+start pose the prediction is also expressed in that pose's world frame. Evaluation
+(`predict_samples`) un-normalises with the batch's `scale` instead (computed by the loader from the
+observed frames' depth, the training normalisation).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from ipjax import geometry
+from ipjax.data import pipeline
+from ipjax.data.kv_store import SampleKV
+from ipjax.data.schema import MAX_CONTEXT, Sample, SampleError
+from ipjax.model.config import IPerceiveConfig
+from ipjax.model.iperceive import IPerceive
+
+MAX_OBSERVED = 1 + MAX_CONTEXT
+SETTINGS_FILE = "inference.json"
+TEXT_BUCKET = 128  # instruction KV is padded to a multiple of this, so few shapes compile
+DEFAULT_FOV_DEG = 60.0  # horizontal FoV assumed for the placeholder intrinsics when none are given
+# Batch keys the model reads (the rest of a loader batch is supervision or host-only).
+MODEL_KEYS = ("images", "frame_mask", "crop_box", "kv_image_k", "kv_image_v", "kv_image_mask", "kv_image_grid",
+              "kv_text_k", "kv_text_v", "kv_text_mask")
+
+
+class CheckpointError(ValueError):
+  """A checkpoint directory that cannot be used; the message says which and why."""
+
+
+class InputError(ValueError):
+  """A bad request: the message names the field (images, instruction, point, start_depth, ...)."""
+
+  def __init__(self, field: str, message: str):
+    super().__init__(f"{field}: {message}")
+    self.field = field
+
+
+# ================================================================================ checkpoints
+
+def read_config(checkpoint_dir: str) -> IPerceiveConfig:
+  """The model config stored beside the parameters (`convert.iperceive.read_checkpoint_config`)."""
+  from convert.iperceive import read_checkpoint_config
+  if not os.path.isdir(checkpoint_dir):
+    raise CheckpointError(f"{checkpoint_dir}: no such checkpoint directory")
+  try:
+    return read_checkpoint_config(checkpoint_dir)
+  except FileNotFoundError as e:
+    raise CheckpointError(str(e)) from None
+  except (ValueError, TypeError, json.JSONDecodeError) as e:
+    raise CheckpointError(f"{checkpoint_dir}: unreadable model config ({e})") from None
+
+
+def load_model(checkpoint_dir: str, dtype=jnp.float32) -> tuple[IPerceive, IPerceiveConfig]:
+  """(model, config) from a checkpoint directory; strict: every parameter present with its shape, none extra.
+
+  dtype: the compute dtype (parameters stay float32).
+  """
+  from convert.iperceive import abstract_iperceive, check_params
+  from convert.mapping import ConversionError
+  from ipjax.checkpoint import load_params
+  from ipjax.model.init import from_params
+
+  cfg = read_config(checkpoint_dir)
+  try:
+    params = load_params(checkpoint_dir)
+  except Exception as e:  # noqa: BLE001 -- Orbax raises many types for a missing or damaged checkpoint
+    raise CheckpointError(f"{checkpoint_dir}: cannot read the parameters ({type(e).__name__}: "
+                          f"{str(e).splitlines()[0][:200] if str(e) else ''})") from None
+  try:
+    check_params(params, nnx.state(abstract_iperceive(cfg), nnx.Param))
+  except ConversionError as e:
+    raise CheckpointError(f"{checkpoint_dir}: {str(e).splitlines()[0]} {' '.join(str(e).split())[:300]}") from None
+  model = from_params(lambda rngs: IPerceive(cfg, dtype=dtype, rngs=rngs), params)
+  return model, cfg
+
+
+@dataclasses.dataclass(frozen=True)
+class InferenceSettings:
+  """How requests are prepared; must match the model's training (module docstring)."""
+
+  image_width: int = 518  # geometric image width (px); height by the loader's resize rule
+  max_height: int | None = None  # None: image_width (taller frames are centre-cropped)
+  vlm_max_tokens: int = 256  # VLM image policy: token budget per frame
+  vlm_min_tokens: int = 64  # and its floor
+  source: str = "defaults"  # where they were read from (informational)
+
+  def to_json(self) -> dict:
+    return {k: v for k, v in dataclasses.asdict(self).items() if k != "source"}
+
+
+def write_settings(checkpoint_dir: str, settings: InferenceSettings) -> None:
+  """Store the preprocessing settings with a checkpoint (read first by `read_settings`)."""
+  with open(os.path.join(checkpoint_dir, SETTINGS_FILE), "w") as f:
+    json.dump(settings.to_json(), f, indent=2)
+
+
+def read_settings(checkpoint_dir: str) -> InferenceSettings:
+  """The checkpoint's `inference.json`, else the trainer's WORKDIR/config.json above it, else defaults."""
+  own = os.path.join(checkpoint_dir, SETTINGS_FILE)
+  if os.path.isfile(own):
+    with open(own) as f:
+      data = json.load(f)
+    try:
+      return InferenceSettings(**data, source=own)
+    except TypeError as e:
+      raise CheckpointError(f"{own}: {e}") from None
+  trainer = os.path.join(os.path.dirname(os.path.abspath(checkpoint_dir)), "config.json")
+  if os.path.isfile(trainer):
+    with open(trainer) as f:
+      c = json.load(f)
+    data, vlm = c.get("data", {}), c.get("vlm", {})
+    d = InferenceSettings()
+    return InferenceSettings(image_width=int(data.get("image_width", d.image_width)),
+                             max_height=data.get("max_height", d.max_height),
+                             vlm_max_tokens=int(vlm.get("max_tokens", d.vlm_max_tokens)),
+                             vlm_min_tokens=int(vlm.get("min_tokens", d.vlm_min_tokens)), source=trainer)
+  return InferenceSettings()
+
+
+# ================================================================================ requests
+
+@dataclasses.dataclass
+class Request:
+  """One prediction request.
+
+  images: RGB uint8 [H, W, 3] arrays, the start image first, then 0-5 context images, all one size.
+  instruction: the instruction text. point: optional (x, y) in start-image pixels (corner origin).
+  start_depth: optional planar depth of the start image in metres [Hd, Wd] (0 = unknown; the aspect
+    ratio of the images), which makes the output metric.
+  intrinsics: optional K [3, 3] of the images (pixels), used for the start camera in plots and outputs.
+  start_pose: optional camera-to-world [4, 4] of the start camera, for outputs in that world frame.
+  """
+
+  images: Sequence[np.ndarray]
+  instruction: str
+  point: tuple[float, float] | None = None
+  start_depth: np.ndarray | None = None
+  intrinsics: np.ndarray | None = None
+  start_pose: np.ndarray | None = None
+
+
+@dataclasses.dataclass
+class Prediction:
+  """The predicted target view of one request (module docstring for frames and units)."""
+
+  cam_to_world: np.ndarray  # [4, 4] target in the start camera's frame
+  fov_deg: tuple[float, float]  # (horizontal, vertical) predicted field of view
+  intrinsics: np.ndarray  # [3, 3] of the predicted view at the input image size, principal point centred
+  units: str  # "metres" or "normalised"
+  scale: float | None  # metres per model unit (depth alignment), None without a start depth
+  context_cam_to_world: np.ndarray  # [S, 4, 4] the model's poses of the observed frames (start first)
+  start_fov_deg: tuple[float, float]  # the model's estimate of the start camera's FoV
+  world_cam_to_world: np.ndarray | None  # [4, 4] in the start pose's world frame, when given
+  input_hw: tuple[int, int]
+  model_hw: tuple[int, int]
+  timings: dict[str, float]
+
+  def to_json(self) -> dict:
+    """JSON-able dict: the pose as 4x4, quaternion (xyzw, of the camera-to-world rotation), translation
+    (the camera centre) and field of view, in the start frame and (when given) the world frame."""
+    def pose(c2w):
+      c2w = np.asarray(c2w, np.float64)
+      return {"cam_to_world": c2w.tolist(), "quaternion_xyzw": geometry.mat_to_quat(c2w[:3, :3]).tolist(),
+              "translation": c2w[:3, 3].tolist()}
+
+    out = {"target": {**pose(self.cam_to_world),
+                      "fov_deg": {"horizontal": self.fov_deg[0], "vertical": self.fov_deg[1]},
+                      "intrinsics": np.asarray(self.intrinsics).tolist()},
+           "frame": "start camera (OpenCV axes: x right, y down, z forward)", "units": self.units,
+           "scale_m_per_unit": self.scale,
+           "observed": [pose(c) for c in self.context_cam_to_world],
+           "start_fov_deg": {"horizontal": self.start_fov_deg[0], "vertical": self.start_fov_deg[1]},
+           "input_hw": list(self.input_hw), "model_hw": list(self.model_hw), "timings_s": self.timings}
+    if self.world_cam_to_world is not None:
+      out["world"] = pose(self.world_cam_to_world)
+    return json_safe(out)
+
+
+def json_safe(x):
+  """Nested lists/dicts with non-finite floats as None (JSON has no inf/NaN; an untrained camera head
+  can emit a zero field of view, whose focal length is infinite)."""
+  if isinstance(x, dict):
+    return {k: json_safe(v) for k, v in x.items()}
+  if isinstance(x, (list, tuple)):
+    return [json_safe(v) for v in x]
+  if isinstance(x, (float, np.floating)):
+    return float(x) if math.isfinite(x) else None
+  if isinstance(x, np.integer):
+    return int(x)
+  return x
+
+
+def default_intrinsics(height: int, width: int, fov_w_deg: float = DEFAULT_FOV_DEG) -> np.ndarray:
+  f = float(geometry.focal_from_fov(math.radians(fov_w_deg), width))
+  return geometry.intrinsics_matrix(f, f, width / 2, height / 2)
+
+
+def check_request(req: Request) -> None:
+  """Raises InputError naming the field for anything the model cannot take."""
+  images = list(req.images)
+  if not images:
+    raise InputError("images", "no images (give the start image first)")
+  if len(images) > MAX_OBSERVED:
+    raise InputError("images", f"{len(images)} images; at most {MAX_OBSERVED} (the start image and up to "
+                               f"{MAX_CONTEXT} context images)")
+  for i, im in enumerate(images):
+    if not isinstance(im, np.ndarray) or im.dtype != np.uint8 or im.ndim != 3 or im.shape[2] != 3:
+      raise InputError(f"images[{i}]", f"must be uint8 [H, W, 3] RGB, got {getattr(im, 'dtype', type(im))} "
+                                       f"{list(getattr(im, 'shape', []))}")
+    if im.shape[:2] != images[0].shape[:2]:
+      raise InputError(f"images[{i}]", f"size {im.shape[1]}x{im.shape[0]} differs from the start image's "
+                                       f"{images[0].shape[1]}x{images[0].shape[0]}; all images must have one size")
+  h, w = images[0].shape[:2]
+  if not isinstance(req.instruction, str) or not req.instruction.strip():
+    raise InputError("instruction", "empty instruction")
+  if req.point is not None:
+    p = np.asarray(req.point, np.float64)
+    if p.shape != (2,) or not np.all(np.isfinite(p)) or not (0 <= p[0] <= w and 0 <= p[1] <= h):
+      raise InputError("point", f"{list(np.ravel(p))} is not an (x, y) inside the {w}x{h} start image")
+  if req.start_depth is not None:
+    d = np.asarray(req.start_depth)
+    if d.ndim != 2 or not np.issubdtype(d.dtype, np.floating):
+      raise InputError("start_depth", f"must be a float [H, W] depth map in metres, got {d.dtype} {list(d.shape)}")
+    if abs(d.shape[1] / d.shape[0] - w / h) > 0.01 * (w / h):
+      raise InputError("start_depth", f"{d.shape[1]}x{d.shape[0]} has another aspect ratio than the "
+                                      f"{w}x{h} images")
+    if np.any(d < 0) or np.any(np.isnan(d)):
+      raise InputError("start_depth", "negative or NaN depth (use 0 for unknown)")
+    if np.mean((d > 0) & np.isfinite(d)) < 0.01:
+      raise InputError("start_depth", "less than 1% of the pixels have a valid depth")
+  if req.intrinsics is not None:
+    k = np.asarray(req.intrinsics, np.float64)
+    if k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] <= 0 or k[1, 1] <= 0:
+      raise InputError("intrinsics", "must be a finite 3x3 pinhole matrix with positive focal lengths")
+  if req.start_pose is not None:
+    c = np.asarray(req.start_pose, np.float64)
+    if c.shape != (4, 4) or not np.all(np.isfinite(c)):
+      raise InputError("start_pose", "must be a finite 4x4 camera-to-world matrix")
+    r = c[:3, :3]
+    if np.abs(r @ r.T - np.eye(3)).max() > 1e-4 or np.linalg.det(r) < 0 or np.abs(c[3] - [0, 0, 0, 1]).max() > 1e-6:
+      raise InputError("start_pose", "rotation is not orthonormal with det +1, or the last row is not [0, 0, 0, 1]")
+
+
+def request_sample(req: Request, index: int = 0) -> Sample:
+  """The request as a `Sample` (the target slot is a placeholder copy of the start image; identity poses)."""
+  check_request(req)
+  images = [np.ascontiguousarray(im) for im in req.images]
+  h, w = images[0].shape[:2]
+  frames = np.stack(images + [images[0]])
+  n = len(frames)
+  k = default_intrinsics(h, w) if req.intrinsics is None else np.asarray(req.intrinsics, np.float64)
+  instruction = {"text": req.instruction}
+  if req.point is not None:
+    instruction["point"] = [float(req.point[0]), float(req.point[1])]
+  sample = Sample(sample_id=f"request-{index}", scene_id="request", images=frames,
+                  cam_to_world=np.tile(np.eye(4), (n, 1, 1)), intrinsics=np.tile(k, (n, 1, 1)),
+                  instruction=instruction)
+  try:
+    return sample.validate()
+  except SampleError as e:
+    raise InputError(e.field, e.message) from None
+
+
+# ================================================================================ the predictor
+
+def _bucket(n: int, size: int) -> int:
+  return max(size, -(-n // size) * size)
+
+
+class Predictor:
+  """A model ready to predict: the jitted forward (compiled once per input shape), the preprocessing
+  settings, and optionally the VLM for on-the-fly KV."""
+
+  def __init__(self, model: IPerceive, cfg: IPerceiveConfig, settings: InferenceSettings = InferenceSettings(),
+               vlm=None):
+    self.cfg, self.settings, self.vlm = cfg, settings, vlm
+    self.patch = cfg.geometry.patch_size
+    if settings.image_width % self.patch:
+      raise CheckpointError(f"image width {settings.image_width} is not a multiple of the patch size {self.patch}")
+    graphdef, self._state = nnx.split(model)
+    patch = self.patch
+    from ipjax.train import model_inputs
+
+    def forward(state, batch):
+      out = nnx.merge(graphdef, state)(*model_inputs(batch, patch))
+      res = {"pose_enc": out["pose_enc"]}
+      if "depth" in out:  # only the start frame's depth is used (depth alignment); XLA drops the rest
+        res["start_depth"] = out["depth"][:, 0, ..., 0]
+      return res
+
+    self._jit = jax.jit(forward)
+    self._compiled: dict = {}
+    self.last_compile_s = 0.0
+
+  @classmethod
+  def from_checkpoint(cls, checkpoint_dir: str, vlm_path: str | None = None, settings: InferenceSettings | None = None,
+                      vlm_device: str = "cpu", vlm_dtype: str = "fp32", dtype=jnp.float32) -> "Predictor":
+    model, cfg = load_model(checkpoint_dir, dtype=dtype)
+    settings = settings or read_settings(checkpoint_dir)
+    vlm = load_vlm(vlm_path, cfg, settings, vlm_device, vlm_dtype) if vlm_path else None
+    return cls(model, cfg, settings, vlm)
+
+  @property
+  def needs_kv(self) -> bool:
+    return bool(self.cfg.fusion_layers)
+
+  # ------------------------------------------------------------------------------ pieces
+
+  def data_config(self, max_frames: int, kvs: Sequence[SampleKV] | None) -> pipeline.DataConfig:
+    """The loader settings of evaluation (no augmentation) for a batch of `max_frames` observed slots."""
+    kw = {}
+    if kvs is not None:
+      kw = dict(load_kv=True, kv_layers=tuple(self.cfg.vlm_layers),
+                max_image_tokens=max(kv.num_image_tokens for kv in kvs),
+                max_text_tokens=_bucket(max(kv.num_text_tokens for kv in kvs), TEXT_BUCKET))
+    return pipeline.DataConfig(sources=(pipeline.Source("<memory>", kv="<memory>"),), batch_size=1,
+                               max_frames=max_frames, image_width=self.settings.image_width, patch_size=self.patch,
+                               max_height=self.settings.max_height, augment=False, shuffle=False, repeat=False,
+                               num_workers=0, extra_frames="subsample", **kw)
+
+  def vlm_kv(self, samples: Sequence[Sample]) -> tuple[list[SampleKV], float]:
+    """KV of the samples' observed frames and instructions from the VLM (one forward), and its seconds."""
+    from ipjax.vlm import hf_kv
+    if self.vlm is None:
+      raise InputError("vlm", "the model fuses VLM keys and values: give a VLM folder (--vlm) or precomputed KV")
+    for s in samples:
+      why = hf_kv.check_instruction(self.vlm.processor, s.instruction_json())
+      if why:
+        raise InputError("instruction", why)
+    t0 = time.perf_counter()
+    outs = hf_kv.extract_kv(self.vlm, [(s.observed_images(), s.instruction_json()) for s in samples],
+                            self.cfg.vlm_layers, storage_bf16=True)
+    seconds = time.perf_counter() - t0
+    return [SampleKV(layers=o.layers, image_k=o.image_k, image_v=o.image_v, image_grid=o.image_grid,
+                     text_k=o.text_k, text_v=o.text_v) for o in outs], seconds
+
+  def batch(self, samples: Sequence[Sample], kvs: Sequence[SampleKV] | None,
+            max_frames: int | None = None) -> dict[str, np.ndarray]:
+    """The loader's per-sample transform (`pipeline.prepare`, evaluation mode) stacked into one batch."""
+    max_frames = max_frames or max(s.num_observed for s in samples)
+    cfg = self.data_config(max_frames, kvs)
+    rng = np.random.default_rng(0)  # unused without augmentation (and by context subsampling in evaluation)
+    exs = [pipeline.prepare(s, cfg, rng, train=False, kv=None if kvs is None else kvs[i])
+           for i, s in enumerate(samples)]
+    shapes = {e["images"].shape for e in exs}
+    if len(shapes) > 1:
+      raise InputError("images", f"the requests' images resize to different shapes {sorted(shapes)}; "
+                                 "predict them in separate batches")
+    return {k: np.stack([e[k] for e in exs]) for k in exs[0]}
+
+  def forward(self, batch: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], float]:
+    """(outputs as numpy, seconds of the forward alone). Compiles ahead of time on a new input shape
+    (its seconds in `last_compile_s`), so the timing excludes compilation."""
+    inputs = {k: batch[k] for k in MODEL_KEYS if k in batch}
+    key = tuple((k, v.shape, str(v.dtype)) for k, v in sorted(inputs.items()))
+    self.last_compile_s = 0.0
+    if key not in self._compiled:
+      t0 = time.perf_counter()
+      self._compiled[key] = self._jit.lower(self._state, inputs).compile()
+      self.last_compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(self._compiled[key](self._state, inputs))
+    seconds = time.perf_counter() - t0
+    return {k: np.asarray(v) for k, v in out.items()}, seconds
+
+  def _kv_for(self, samples: Sequence[Sample], kvs) -> tuple[list[SampleKV] | None, float]:
+    if kvs == "vlm" or (kvs is None and self.needs_kv):
+      return self.vlm_kv(samples)
+    return (list(kvs) if kvs is not None else None), 0.0
+
+  def _decode(self, pose_enc: np.ndarray, hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Pose encodings [..., 9] at model size hw -> (camera-to-world [..., 4, 4] in normalised units, fov [..., 2])."""
+    with np.errstate(divide="ignore"):  # intrinsics of a zero FoV are not used here
+      w2c, _ = geometry.pose_encoding_to_extri_intri(np.asarray(pose_enc, np.float64), hw)
+    return geometry.extrinsics_to_cam_to_world(w2c), np.stack([pose_enc[..., 8], pose_enc[..., 7]], -1)
+
+  # ------------------------------------------------------------------------------ evaluation API
+
+  def predict_samples(self, samples: Sequence[Sample], kvs: Sequence[SampleKV] | str | None = None,
+                      max_frames: int | None = None) -> list[dict]:
+    """Predictions for dataset samples (with poses and depth), metric through the batch's `scale`.
+
+    kvs: precomputed KV per sample, "vlm" (computed now), or None (the VLM when the model needs KV).
+    Returns per sample: `cam_to_world` [4, 4] in the sample's world frame (metres), `relative` [4, 4]
+    in the start frame (metres), `fov_deg` (h, w) of the predicted view, `scale`, and `timings`.
+    """
+    kv_list, vlm_s = self._kv_for(samples, kvs)
+    batch = self.batch(samples, kv_list, max_frames)
+    out, geo_s = self.forward(batch)
+    hw = batch["images"].shape[2:4]
+    c2w, fov = self._decode(out["pose_enc"][:, -1], hw)
+    res = []
+    for i, s in enumerate(samples):
+      rel = c2w[i].copy()
+      rel[:3, 3] *= float(batch["scale"][i])
+      res.append({"relative": rel, "cam_to_world": np.asarray(s.cam_to_world[0], np.float64) @ rel,
+                  "fov_deg": tuple(np.degrees(fov[i]).tolist()), "scale": float(batch["scale"][i]),
+                  "timings": {"vlm": vlm_s / len(samples), "geometric": geo_s / len(samples),
+                              "compile": self.last_compile_s}})
+    return res
+
+  # ------------------------------------------------------------------------------ user API
+
+  def predict(self, requests: Sequence[Request], kvs: Sequence[SampleKV] | None = None) -> list[Prediction]:
+    """Predictions for a batch of requests (images of one size after resizing; see `Request`)."""
+    t0 = time.perf_counter()
+    samples = [request_sample(r, i) for i, r in enumerate(requests)]
+    if any(r.start_depth is not None for r in requests) and self.cfg.geometry.depth_head is False:
+      raise InputError("start_depth", "the model has no depth head, so its output cannot be made metric")
+    prep_s = time.perf_counter() - t0
+    kv_list, vlm_s = self._kv_for(samples, kvs)
+    t0 = time.perf_counter()
+    batch = self.batch(samples, kv_list)
+    prep_s += time.perf_counter() - t0
+    out, geo_s = self.forward(batch)
+    t0 = time.perf_counter()
+    hw = tuple(batch["images"].shape[2:4])
+    c2w, fov = self._decode(out["pose_enc"], hw)  # [B, S+1, 4, 4], [B, S+1, 2]
+    preds = []
+    for i, (req, s) in enumerate(zip(requests, samples)):
+      n_obs = s.num_observed
+      scale = None
+      if req.start_depth is not None:
+        scale = depth_alignment_scale(req.start_depth, out["start_depth"][i], s.frame_size, hw, self.settings)
+      target = c2w[i, -1].copy()
+      observed = c2w[i, :n_obs].copy()
+      if scale is not None:
+        target[:3, 3] *= scale
+        observed[:, :3, 3] *= scale
+      in_h, in_w = s.frame_size
+      y0, x0, y1, x1 = pipeline.source_window(in_h, in_w, hw)
+      fov_w, fov_h = (float(v) for v in fov[i, -1])
+      with np.errstate(divide="ignore"):  # a zero FoV (untrained head) has an infinite focal length
+        k = geometry.intrinsics_matrix(geometry.focal_from_fov(fov_w, x1 - x0),
+                                       geometry.focal_from_fov(fov_h, y1 - y0), in_w / 2, in_h / 2)
+      world = None
+      if req.start_pose is not None:
+        world = np.asarray(req.start_pose, np.float64) @ target
+      preds.append(Prediction(
+          cam_to_world=target, fov_deg=(math.degrees(fov_w), math.degrees(fov_h)), intrinsics=np.asarray(k),
+          units="metres" if scale is not None else "normalised", scale=scale, context_cam_to_world=observed,
+          start_fov_deg=tuple(float(math.degrees(v)) for v in fov[i, 0]), world_cam_to_world=world,
+          input_hw=(in_h, in_w), model_hw=hw,
+          timings={"vlm": vlm_s / len(requests), "geometric": geo_s / len(requests),
+                   "preprocess": prep_s / len(requests), "compile": self.last_compile_s}))
+    post_s = time.perf_counter() - t0
+    for p in preds:
+      p.timings["postprocess"] = post_s / len(requests)
+    return preds
+
+
+def depth_alignment_scale(depth: np.ndarray, pred_depth: np.ndarray, image_hw: tuple[int, int],
+                          model_hw: tuple[int, int], settings: InferenceSettings) -> float:
+  """Metres per model unit: median of given / predicted start-frame depth over pixels valid in both.
+
+  depth: metres [Hd, Wd] at the images' aspect; it is brought to the model's view with the images'
+  crop and a nearest resize (the loader's depth rule). pred_depth: [h, w] the model's start depth.
+  """
+  d = np.asarray(depth, np.float32)
+  hd, wd = d.shape
+  y0, x0, y1, x1 = pipeline.source_window(hd, wd, model_hw)
+  view = pipeline._resize(d[y0:y1, x0:x1], model_hw, nearest=True)  # the loader's depth resize
+  pred = np.asarray(pred_depth, np.float64)
+  valid = (view > 0) & np.isfinite(view) & (pred > 1e-6) & np.isfinite(pred)
+  if valid.mean() < 0.01:
+    raise InputError("start_depth", "fewer than 1% of the pixels have both a given and a predicted depth")
+  return float(np.median(view[valid] / pred[valid]))
+
+
+def load_vlm(path: str, cfg: IPerceiveConfig, settings: InferenceSettings, device: str = "cpu",
+             dtype: str = "fp32"):
+  """The VLM for on-the-fly KV, checked against the model (layers, KV heads, head size)."""
+  from transformers.utils import logging as hf_logging
+
+  from ipjax.vlm import hf_kv
+  hf_logging.disable_progress_bar()
+  hf_logging.set_verbosity_error()
+  try:
+    vlm = hf_kv.load_vlm(path, device=device, dtype=dtype, max_tokens=settings.vlm_max_tokens,
+                         min_tokens=settings.vlm_min_tokens)
+  except OSError as e:
+    raise InputError("vlm", f"{path}: cannot load the model ({e})") from None
+  except hf_kv.VLMError as e:
+    raise InputError("vlm", str(e)) from None
+  if max(cfg.vlm_layers) >= vlm.num_layers or (vlm.kv_heads, vlm.head_dim) != (cfg.vlm_kv_heads, cfg.vlm_head_dim):
+    raise InputError("vlm", f"{path}: {vlm.num_layers} layers with {vlm.kv_heads} KV heads of {vlm.head_dim}, but the "
+                            f"model reads layers {list(cfg.vlm_layers)} with {cfg.vlm_kv_heads} heads of "
+                            f"{cfg.vlm_head_dim}")
+  return vlm

@@ -1,0 +1,240 @@
+"""Predict the view that fulfils an instruction, from your own images.
+
+    python -m ipjax.predict --checkpoint runs/tiny/model --vlm data/tiny_vlm \\
+        --images start.jpg ctx1.jpg --instruction "look at the red chair from its left side" \\
+        [--point 412,230] [--start-depth start_depth.png] [--intrinsics fx,fy,cx,cy] \\
+        [--start-pose pose.txt | --start-pose r00,r01,...,r33] [--plot out.png] [--out result.json]
+
+Images of any size (all one size), the start image first, then up to 5 context images. They are
+prepared by the loader's rule with the checkpoint's settings (`ipjax.inference`), the VLM's keys and
+values are computed on the fly from `--vlm` (a local Qwen3-VL folder), and one forward pass predicts
+the target camera. Printed and written (`--out`) as JSON: the target's 4x4 camera-to-world,
+quaternion (xyzw), translation and field of view in the start camera's frame (OpenCV axes); metric
+when `--start-depth` is given (a 16-bit PNG in millimetres, `--depth-scale` units per metre, or a
+float .npy in metres), in the world frame as well when `--start-pose` (the start camera-to-world, 16
+numbers row-major or a text file with a 4x4 matrix; write `--start-pose=-0.5,...` when the first
+number is negative) is given. `--plot` draws the inputs and a
+top-down view (start-camera x-z plane) of the start, context and predicted cameras.
+
+Bad input (an unreadable image, images of different sizes, a missing checkpoint, more than 6
+images, an empty instruction...) exits with status 2 and one line naming the problem.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import sys
+
+import numpy as np
+
+from ipjax.data.schema import MAX_CONTEXT
+
+MAX_IMAGES = 1 + MAX_CONTEXT
+PROG = "ipjax.predict"
+
+
+class UsageError(ValueError):
+  """A bad command-line input: the message is the one line shown."""
+
+
+def read_image(path: str) -> np.ndarray:
+  import cv2
+  if not os.path.isfile(path):
+    raise UsageError(f"--images {path}: no such file")
+  img = cv2.imread(path, cv2.IMREAD_COLOR)
+  if img is None:
+    raise UsageError(f"--images {path}: cannot read it as an image")
+  return np.ascontiguousarray(img[:, :, ::-1])
+
+
+def read_depth(path: str, units_per_metre: float) -> np.ndarray:
+  """Depth in metres [H, W] from a 16-bit PNG (units_per_metre, 0 = unknown) or a float .npy (metres)."""
+  import cv2
+  if not os.path.isfile(path):
+    raise UsageError(f"--start-depth {path}: no such file")
+  if path.endswith(".npy"):
+    try:
+      d = np.load(path, allow_pickle=False)
+    except ValueError as e:
+      raise UsageError(f"--start-depth {path}: cannot read it as .npy ({e})") from None
+    if d.ndim != 2 or not np.issubdtype(d.dtype, np.floating):
+      raise UsageError(f"--start-depth {path}: expected a float [H, W] array in metres, got {d.dtype} {list(d.shape)}")
+    return np.where(np.isfinite(d), d, 0.0).astype(np.float32)
+  d = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+  if d is None:
+    raise UsageError(f"--start-depth {path}: cannot read it as an image")
+  if d.ndim != 2 or d.dtype != np.uint16:
+    raise UsageError(f"--start-depth {path}: expected a single-channel 16-bit PNG, got {d.dtype} {list(d.shape)}")
+  return (d.astype(np.float32) / units_per_metre).astype(np.float32)
+
+
+def parse_numbers(text: str, flag: str, count: int | tuple[int, ...]) -> np.ndarray:
+  counts = (count,) if isinstance(count, int) else count
+  try:
+    values = np.array([float(v) for v in text.replace(";", ",").split(",")], np.float64)
+  except ValueError:
+    raise UsageError(f"{flag} {text!r}: expected {' or '.join(map(str, counts))} comma-separated numbers") from None
+  if len(values) not in counts or not np.all(np.isfinite(values)):
+    raise UsageError(f"{flag} {text!r}: expected {' or '.join(map(str, counts))} finite comma-separated numbers")
+  return values
+
+
+def read_pose(text: str) -> np.ndarray:
+  """A 4x4 camera-to-world from 16 comma-separated numbers or a text/JSON file holding a 4x4 matrix."""
+  if os.path.isfile(text):
+    try:
+      if text.endswith(".json"):
+        with open(text) as f:
+          m = np.asarray(json.load(f), np.float64)
+      else:
+        m = np.loadtxt(text, dtype=np.float64)
+    except (ValueError, OSError, json.JSONDecodeError) as e:
+      raise UsageError(f"--start-pose {text}: cannot read a 4x4 matrix ({e})") from None
+    if m.shape != (4, 4):
+      raise UsageError(f"--start-pose {text}: expected a 4x4 matrix, got shape {list(m.shape)}")
+    return m
+  return parse_numbers(text, "--start-pose", 16).reshape(4, 4)
+
+
+def build_parser() -> argparse.ArgumentParser:
+  p = argparse.ArgumentParser(prog=f"python -m {PROG}", description=__doc__.split("\n\n")[0],
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--checkpoint", required=True, help="model checkpoint directory (WORKDIR/model of a training run)")
+  p.add_argument("--vlm", default=None, help="local Qwen3-VL folder for the KV (needed by models with fusion)")
+  p.add_argument("--images", nargs="+", required=True, help="start image, then 0-5 context images")
+  p.add_argument("--instruction", required=True)
+  p.add_argument("--point", default=None, help="x,y: a pixel of the start image that disambiguates the target")
+  p.add_argument("--start-depth", default=None, help="start-image depth: 16-bit PNG or float .npy in metres")
+  p.add_argument("--depth-scale", type=float, default=1000.0, help="PNG depth units per metre (1000: millimetres)")
+  p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy of the images, in pixels")
+  p.add_argument("--start-pose", default=None, help="start camera-to-world: 16 numbers row-major, or a file")
+  p.add_argument("--plot", default=None, help="PNG of the inputs and a top-down view of the cameras")
+  p.add_argument("--out", default=None, help="write the result JSON here")
+  p.add_argument("--image-width", type=int, default=None, help="override the checkpoint's geometric image width")
+  p.add_argument("--vlm-max-tokens", type=int, default=None, help="override the VLM token budget per frame")
+  p.add_argument("--vlm-min-tokens", type=int, default=None, help="override the VLM token floor per frame")
+  p.add_argument("--vlm-device", default="cpu", help="torch device of the VLM: cpu, cuda, cuda:N")
+  p.add_argument("--vlm-dtype", default="fp32", choices=("fp32", "bf16"))
+  p.add_argument("--threads", type=int, default=0, help="torch CPU threads for the VLM (0: torch's default)")
+  return p
+
+
+def gather_request(a: argparse.Namespace):
+  """Reads and checks every input file before any model is loaded (fast failure)."""
+  from ipjax.inference import Request, check_request
+  if len(a.images) > MAX_IMAGES:
+    raise UsageError(f"--images: {len(a.images)} images; at most {MAX_IMAGES} (the start image and up to "
+                     f"{MAX_CONTEXT} context images)")
+  images = [read_image(p) for p in a.images]
+  for path, im in zip(a.images[1:], images[1:]):
+    if im.shape != images[0].shape:
+      raise UsageError(f"--images: {path} is {im.shape[1]}x{im.shape[0]} but {a.images[0]} is "
+                       f"{images[0].shape[1]}x{images[0].shape[0]}; all images must have one size")
+  if not a.instruction.strip():
+    raise UsageError("--instruction is empty")
+  point = tuple(parse_numbers(a.point, "--point", 2)) if a.point else None
+  depth = read_depth(a.start_depth, a.depth_scale) if a.start_depth else None
+  k = None
+  if a.intrinsics:
+    fx, fy, cx, cy = parse_numbers(a.intrinsics, "--intrinsics", 4)
+    k = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float64)
+  pose = read_pose(a.start_pose) if a.start_pose else None
+  req = Request(images=images, instruction=a.instruction, point=point, start_depth=depth, intrinsics=k,
+                start_pose=pose)
+  check_request(req)
+  return req
+
+
+def check_checkpoint(path: str) -> None:
+  from convert.iperceive import CONFIG_FILE
+  if not os.path.isdir(path):
+    raise UsageError(f"--checkpoint {path}: no such directory")
+  if not os.path.isfile(os.path.join(path, CONFIG_FILE)):
+    raise UsageError(f"--checkpoint {path}: not a model checkpoint (no {CONFIG_FILE})")
+
+
+def settings_for(a: argparse.Namespace):
+  import dataclasses
+
+  from ipjax.inference import read_settings
+  s = read_settings(a.checkpoint)
+  over = {k: v for k, v in (("image_width", a.image_width), ("vlm_max_tokens", a.vlm_max_tokens),
+                            ("vlm_min_tokens", a.vlm_min_tokens)) if v is not None}
+  return dataclasses.replace(s, **over, source=s.source + (" + flags" if over else "")) if over else s
+
+
+def plot_prediction(path: str, req, pred, image_names) -> None:
+  """Inputs (point marked) and a top-down view of the cameras in the start frame's x-z plane."""
+  from ipjax import plots
+  plt = plots.pyplot()
+  n = len(req.images)
+  fig, axes = plt.subplots(1, n + 1, figsize=(3.2 * (n + 1), 3.2))
+  for i, (ax, im) in enumerate(zip(axes[:n], req.images)):
+    ax.imshow(im)
+    ax.set_title(("start: " if i == 0 else f"context {i}: ") + os.path.basename(image_names[i]), fontsize=8)
+    ax.axis("off")
+  if req.point is not None:
+    axes[0].plot(req.point[0], req.point[1], "x", color="red", ms=10, mew=2)
+  fov_start = math.radians(pred.start_fov_deg[0])
+  if req.intrinsics is not None:
+    fov_start = 2 * math.atan(req.images[0].shape[1] / 2 / float(req.intrinsics[0, 0]))
+  cams = [(np.eye(4), fov_start, "tab:blue", "start")]
+  for i, c in enumerate(pred.context_cam_to_world[1:]):
+    cams.append((c, fov_start, "tab:gray", "context (predicted)" if i == 0 else None))
+  cams.append((pred.cam_to_world, math.radians(pred.fov_deg[0]), "tab:red", "target (predicted)"))
+  units = "m" if pred.units == "metres" else "model units"
+  plots.topdown(axes[n], cams, (0, 2), (f"x ({units})", f"z forward ({units})"))
+  axes[n].set_title("top-down, start camera frame", fontsize=8)
+  fig.suptitle(req.instruction, fontsize=9)
+  plots.save(fig, path)
+
+
+def compact_json(obj) -> str:
+  """Indented JSON with every innermost list of numbers on one line (matrix rows stay readable)."""
+  text = json.dumps(obj, indent=2)
+  return re.sub(r"\[\s+([-+\d.eE,\snul]+?)\s+\]", lambda m: "[" + " ".join(m.group(1).split()) + "]", text)
+
+
+def main(argv=None) -> int:
+  a = build_parser().parse_args(argv)
+  from ipjax.inference import CheckpointError, InputError, Predictor, load_model, load_vlm
+  try:
+    req = gather_request(a)
+    check_checkpoint(a.checkpoint)
+    if a.threads:
+      import torch
+      torch.set_num_threads(a.threads)
+    settings = settings_for(a)
+    model, cfg = load_model(a.checkpoint)
+    if cfg.fusion_layers and not a.vlm:
+      raise UsageError(f"--vlm is required: the model fuses VLM keys and values at layers {list(cfg.fusion_layers)}")
+    vlm = load_vlm(a.vlm, cfg, settings, a.vlm_device, a.vlm_dtype) if a.vlm else None
+    predictor = Predictor(model, cfg, settings, vlm)
+    [pred] = predictor.predict([req])
+  except (UsageError, CheckpointError, InputError) as e:
+    print(f"{PROG}: error: {e}", file=sys.stderr)
+    return 2
+  result = {"instruction": a.instruction, "images": list(a.images), "point": list(req.point) if req.point else None,
+            "checkpoint": a.checkpoint, "settings": {**settings.to_json(), "source": settings.source},
+            **pred.to_json()}
+  text = compact_json(result)
+  print(text)
+  try:
+    if a.out:
+      os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+      with open(a.out, "w") as f:
+        f.write(text + "\n")
+    if a.plot:
+      plot_prediction(a.plot, req, pred, a.images)
+  except OSError as e:
+    print(f"{PROG}: error: cannot write the output: {e}", file=sys.stderr)
+    return 1
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

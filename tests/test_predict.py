@@ -1,0 +1,201 @@
+"""Inference: checkpoint loading, settings, the batch API, metric / world outputs, the CLI and its errors."""
+
+import json
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from ipjax import inference as I
+from ipjax import predict
+from ipjax.data import records
+from ipjax.data.kv_store import KVStore
+from tests import eval_helpers as H
+
+
+@pytest.fixture(scope="module")
+def dirs(tmp_path_factory):
+  return H.session_dirs(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def predictor(dirs):
+  return H.shared_predictor(dirs["ckpt"], dirs["vlm"])
+
+
+@pytest.fixture(scope="module")
+def samples(dirs):
+  src = records.open_split(dirs["data"], "test")
+  return [src.get(i) for i in range(len(src))]
+
+
+def two_frame(samples):
+  return next(s for s in samples if s.num_observed == 2)
+
+
+def request_of(sample, **kw):
+  pt = sample.instruction.get("point")
+  return I.Request(images=list(sample.observed_images()), instruction=sample.instruction["text"],
+                   point=tuple(pt) if pt else None, **kw)
+
+
+def test_load_model_is_exact_and_strict(dirs, tmp_path):
+  from convert.iperceive import save_checkpoint
+  from ipjax.checkpoint import param_dict
+  model, cfg = I.load_model(dirs["ckpt"])
+  assert cfg == H.tiny_model_config()
+  want = H.random_params(cfg, seed=0)
+  got = {k: np.asarray(v) for k, v in param_dict(model).items()}
+  assert sorted(got) == sorted(want) and all(np.array_equal(got[k], want[k]) for k in want)
+  # A checkpoint that does not fit its config is refused with the reason, not half-loaded.
+  bad = dict(want)
+  bad.pop(sorted(bad)[0])
+  save_checkpoint(str(tmp_path / "bad"), bad, cfg)
+  with pytest.raises(I.CheckpointError, match="missing"):
+    I.load_model(str(tmp_path / "bad"))
+  with pytest.raises(I.CheckpointError, match="no such checkpoint"):
+    I.load_model(str(tmp_path / "nowhere"))
+
+
+def test_settings_come_from_the_checkpoint_then_the_trainer_config(tmp_path):
+  ckpt = tmp_path / "run" / "model"
+  ckpt.mkdir(parents=True)
+  assert I.read_settings(str(ckpt)) == I.InferenceSettings()
+  with open(tmp_path / "run" / "config.json", "w") as f:  # what ipjax.train writes into WORKDIR
+    json.dump({"data": {"image_width": 112, "max_height": None}, "vlm": {"max_tokens": 16, "min_tokens": 4}}, f)
+  s = I.read_settings(str(ckpt))
+  assert (s.image_width, s.max_height, s.vlm_max_tokens, s.vlm_min_tokens) == (112, None, 16, 4)
+  I.write_settings(str(ckpt), I.InferenceSettings(image_width=224, vlm_max_tokens=32, vlm_min_tokens=8))
+  s = I.read_settings(str(ckpt))
+  assert (s.image_width, s.vlm_max_tokens, s.vlm_min_tokens) == (224, 32, 8) and s.source.endswith("inference.json")
+
+
+def test_batch_equals_single_requests(predictor, samples):
+  a, b = two_frame(samples), [s for s in samples if s.num_observed == 2][-1]
+  reqs = [request_of(a), request_of(b, start_pose=np.eye(4))]
+  batch = predictor.predict(reqs)
+  for req, p in zip(reqs, batch):
+    [alone] = predictor.predict([req])
+    np.testing.assert_allclose(p.cam_to_world, alone.cam_to_world, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(p.fov_deg, alone.fov_deg, rtol=1e-4, atol=1e-5)
+    assert p.units == "normalised" and p.scale is None
+    assert p.model_hw == (84, 112) and p.input_hw == a.frame_size  # 64x48 -> width 112, height round(84/14)*14
+  np.testing.assert_allclose(batch[1].world_cam_to_world, batch[1].cam_to_world)
+  assert np.isfinite(batch[0].cam_to_world).all()
+  # Different instructions give different predictions (the KV reaches the target frame).
+  other = predictor.predict([request_of(a, ), I.Request(images=reqs[0].images, instruction="look at the ceiling")])
+  assert np.abs(other[0].cam_to_world - other[1].cam_to_world).max() > 1e-4
+
+
+def test_request_path_matches_the_dataset_path_and_precomputed_kv(predictor, samples, dirs):
+  """A request built from a sample's images, text and point is the sample as the loader and the KV
+  precompute see it: same instruction JSON (point in 0-1000 units), same VLM KV, same prediction."""
+  s = two_frame(samples)
+  [req] = predictor.predict([request_of(s)])
+  [via_vlm] = predictor.predict_samples([s], kvs="vlm")
+  [via_store] = predictor.predict_samples([s], kvs=[KVStore(dirs["kv"]).get(s.sample_id)])
+  rel = via_vlm["relative"].copy()
+  rel[:3, 3] /= via_vlm["scale"]  # predict_samples is metric through the loader's scale
+  np.testing.assert_allclose(req.cam_to_world, rel, rtol=1e-4, atol=1e-5)
+  np.testing.assert_allclose(via_store["cam_to_world"], via_vlm["cam_to_world"], rtol=1e-4, atol=1e-5)
+  np.testing.assert_allclose(via_vlm["cam_to_world"], s.cam_to_world[0] @ via_vlm["relative"], atol=1e-12)
+  assert via_vlm["timings"]["vlm"] > 0 and via_store["timings"]["vlm"] == 0.0
+
+
+def test_depth_makes_it_metric_and_the_start_pose_gives_the_world_frame(predictor, samples):
+  s = two_frame(samples)
+  req = request_of(s)
+  [norm] = predictor.predict([req])
+  sample = I.request_sample(req)
+  kvs, _ = predictor.vlm_kv([sample])
+  out, _ = predictor.forward(predictor.batch([sample], kvs))
+  pred_depth = out["start_depth"][0]  # [84, 112], the input's aspect
+  pose = s.cam_to_world[0]
+  [metric] = predictor.predict([request_of(s, start_depth=2.5 * pred_depth, start_pose=pose)])
+  assert metric.units == "metres" and metric.scale == pytest.approx(2.5, rel=1e-6)
+  np.testing.assert_allclose(metric.cam_to_world[:3, :3], norm.cam_to_world[:3, :3], atol=1e-5)
+  np.testing.assert_allclose(metric.cam_to_world[:3, 3], 2.5 * norm.cam_to_world[:3, 3], rtol=1e-4, atol=1e-5)
+  np.testing.assert_allclose(metric.world_cam_to_world, pose @ metric.cam_to_world, atol=1e-9)
+  j = metric.to_json()
+  assert j["units"] == "metres" and np.allclose(j["world"]["cam_to_world"], metric.world_cam_to_world)
+  q = np.asarray(j["target"]["quaternion_xyzw"])
+  from ipjax import geometry
+  np.testing.assert_allclose(geometry.quat_to_mat(q), metric.cam_to_world[:3, :3], atol=1e-9)
+  json.dumps(j, allow_nan=False)  # strict JSON, even for an untrained camera head's zero FoV
+
+
+def test_request_errors_name_the_field():
+  im = np.zeros((48, 64, 3), np.uint8)
+  cases = [(I.Request([], "x"), "images"), (I.Request([im] * 7, "x"), "images"),
+           (I.Request([im, np.zeros((40, 64, 3), np.uint8)], "x"), "images[1]"),
+           (I.Request([im], "  "), "instruction"), (I.Request([im], "x", point=(70.0, 3.0)), "point"),
+           (I.Request([im], "x", start_depth=np.ones((10, 10), np.float32)), "start_depth"),
+           (I.Request([im], "x", start_pose=np.diag([1.0, 1.0, -1.0, 1.0])), "start_pose")]
+  for req, field in cases:
+    with pytest.raises(I.InputError) as e:
+      I.check_request(req)
+    assert e.value.field == field
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+
+@pytest.fixture(scope="module")
+def files(dirs, samples, tmp_path_factory):
+  d = tmp_path_factory.mktemp("predict_files")
+  s = two_frame(samples)
+  paths = []
+  for j, im in enumerate(s.observed_images()):
+    paths.append(str(d / f"im{j}.png"))
+    cv2.imwrite(paths[-1], im[:, :, ::-1])
+  cv2.imwrite(str(d / "depth.png"), np.round(s.depth[0] * 1000).astype(np.uint16))
+  cv2.imwrite(str(d / "small.png"), np.zeros((30, 40, 3), np.uint8))
+  (d / "broken.png").write_bytes(b"not an image")
+  return {"dir": d, "images": paths, "sample": s}
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"images": ["broken.png"]}, "cannot read it as an image"),
+    ({"images": ["missing.png"]}, "no such file"),
+    ({"images": ["im0.png", "small.png"]}, "all images must have one size"),
+    ({"images": ["im0.png"] * 7}, "at most 6"),
+    ({"instruction": "   "}, "--instruction is empty"),
+    ({"checkpoint": "no_checkpoint_here"}, "--checkpoint no_checkpoint_here: no such directory"),
+    ({"point": "500,3"}, "point"),
+    ({"intrinsics": "1,2,3"}, "--intrinsics"),
+    ({"start-pose": "1,2,3"}, "--start-pose"),
+])
+def test_cli_bad_input_is_one_line_and_exit_2(files, dirs, capsys, monkeypatch, change, message):
+  monkeypatch.chdir(files["dir"])
+  args = {"checkpoint": dirs["ckpt"], "vlm": dirs["vlm"], "images": ["im0.png", "im1.png"], "instruction": "look"}
+  args.update(change)
+  argv = []
+  for k, v in args.items():
+    argv += [f"--{k}", *v] if isinstance(v, list) else [f"--{k}", v]
+  capsys.readouterr()
+  assert predict.main(argv) == 2
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and err.startswith("ipjax.predict: error:") and message in err
+
+
+@pytest.mark.slow
+def test_cli_writes_json_and_plot_matching_the_api(files, dirs, predictor, capsys):
+  s = files["sample"]
+  out, plot = str(files["dir"] / "res.json"), str(files["dir"] / "plot.png")
+  argv = ["--checkpoint", dirs["ckpt"], "--vlm", dirs["vlm"], "--images", *files["images"],
+          "--instruction", s.instruction["text"], "--start-depth", str(files["dir"] / "depth.png"),
+          "--start-pose=" + ",".join(str(v) for v in s.cam_to_world[0].ravel()), "--out", out, "--plot", plot]
+  if s.instruction.get("point"):
+    argv += ["--point", ",".join(str(v) for v in s.instruction["point"])]
+  assert predict.main(argv) == 0
+  printed = json.loads(capsys.readouterr().out)
+  with open(out) as f:
+    written = json.load(f)
+  assert printed == written
+  depth_m = np.round(s.depth[0] * 1000).astype(np.uint16).astype(np.float32) / 1000
+  [api] = predictor.predict([request_of(s, start_depth=depth_m, start_pose=s.cam_to_world[0])])
+  np.testing.assert_allclose(written["target"]["cam_to_world"], api.cam_to_world, rtol=1e-4, atol=1e-5)
+  np.testing.assert_allclose(written["world"]["cam_to_world"], api.world_cam_to_world, rtol=1e-4, atol=1e-5)
+  assert written["units"] == "metres" and written["scale_m_per_unit"] == pytest.approx(api.scale, rel=1e-5)
+  assert set(written["timings_s"]) >= {"vlm", "geometric"}
+  assert os.path.getsize(plot) > 10_000 and cv2.imread(plot) is not None
