@@ -1,0 +1,372 @@
+"""Score a model and baselines on a test split the way the paper does (section 6, appendices D-E).
+
+    python -m ipjax.evaluate --checkpoint runs/tiny/model --kv data/synthetic_tiny_kv \\
+        --data data/synthetic_tiny --split test --baseline start --baseline nbv --out eval/tiny
+
+Methods: the model (`--checkpoint`, with precomputed KV from `--kv` or the VLM on the fly from `--vlm`)
+and any baselines (`--baseline start|nbv`, `ipjax.baselines`). Cases are grouped by scene, so each
+scene's occupancy grid, surface voxels and distance transform are built once (`metrics.SceneGrid`);
+per case every method predicts one camera-to-world pose in the world frame (the model's normalised
+output times the loader's `scale`, composed with the start camera), the predicted view is rendered
+with the synthetic renderer at the sample's resolution and intrinsics (the robot's camera, for every
+method), and the metrics are computed (`ipjax.metrics`): e_t (m), e_r (deg), voxel-matching F1
+(k = 2), constraint violation (target not visible in the render, or a collision), and the method's
+runtime (the model: VLM KV when computed on the fly plus the geometric forward, compilation
+excluded; baselines: their wall time).
+
+Writes into OUT: `<method>/cases.jsonl` (one line per case), `<method>/summary.json` (means with
+95% bootstrap intervals, 10,000 resamples), `table.md` / `table.json` (every method evaluated into
+OUT so far, laid out like the paper's Table 3), `metrics.png` (one panel per metric, intervals as
+error bars) and `cases.png` (the first cases: start, target and each method's rendered view).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from ipjax import metrics
+from ipjax.baselines import BASELINES, Case
+
+PROG = "ipjax.evaluate"
+TABLE_METRICS = (("e_t", "e_t (m) ↓", 1.0, 2), ("e_r", "e_r (deg) ↓", 1.0, 2), ("f1", "F1 ↑", 1.0, 4),
+                 ("violation", "CV (%) ↓", 100.0, 1), ("time_s", "Time (s) ↓", 1.0, 3))
+
+
+class EvalError(ValueError):
+  """Stops the evaluation with one clear line."""
+
+
+# ================================================================================ the model as a method
+
+class ModelMethod:
+  """The trained model behind the method interface (precomputed KV by sample id, or the VLM)."""
+
+  name = "model"
+
+  def __init__(self, predictor, kv_dir: str | None = None, max_frames: int | None = None,
+               label: str = "I-Perceive (ipjax)"):
+    from ipjax.data.kv_store import KVStore
+    self.predictor, self.max_frames, self.label = predictor, max_frames, label
+    self.kv = None
+    if kv_dir is not None:
+      try:
+        self.kv = KVStore(kv_dir)
+      except (FileNotFoundError, ValueError) as e:
+        raise EvalError(f"--kv {kv_dir}: {e}") from None
+      want = tuple(predictor.cfg.vlm_layers)
+      if self.kv.layers and self.kv.layers != want:
+        raise EvalError(f"--kv {kv_dir}: holds VLM layers {list(self.kv.layers)}, the model reads {list(want)}")
+    elif predictor.needs_kv and predictor.vlm is None:
+      raise EvalError("the model fuses VLM keys and values: give --kv (precomputed) or --vlm (computed on the fly)")
+    self.includes_vlm = self.kv is None and predictor.needs_kv
+
+  def __call__(self, case: Case) -> tuple[np.ndarray, dict]:
+    s = case.sample
+    kvs = [self.kv.get(s.sample_id)] if self.kv is not None else None
+    [p] = self.predictor.predict_samples([s], kvs=kvs, max_frames=self.max_frames)
+    t = p["timings"]
+    return p["cam_to_world"], {"time_s": t["vlm"] + t["geometric"], "vlm_s": t["vlm"], "geometric_s": t["geometric"],
+                               "compile_s": t["compile"], "fov_pred_deg": list(p["fov_deg"]), "scale": p["scale"]}
+
+
+# ================================================================================ scoring
+
+def score(case: Case, c2w: np.ndarray, vis_gt: np.ndarray, keep_render: bool = False) -> tuple[dict, object]:
+  """Every metric of one predicted pose against the case's target frame; (row, render or None)."""
+  from ipjax.data.render import render
+  s = case.sample
+  gt, k, hw = s.cam_to_world[-1], s.intrinsics[-1], s.frame_size
+  if not np.all(np.isfinite(c2w)):  # a diverged prediction: a failure on every count, never a crash
+    row = {"e_t": math.nan, "e_r": math.nan, "f1": 0.0, "precision": 0.0, "recall": 0.0, "n_vis_gt": len(vis_gt),
+           "n_vis_pred": 0, "target_fraction": 0.0, "in_collision": True, "violation": True, "non_finite": True}
+    return row, None
+  vis = case.grid.visible(c2w, k, hw)
+  f1 = metrics.voxel_f1(vis_gt, vis)
+  r = render(case.scene, c2w, k, hw, shade=keep_render)
+  frac = metrics.target_fraction(r.instance, s.target_object_id) if s.target_object_id is not None else 0.0
+  collide = case.grid.in_collision(c2w[:3, 3])
+  row = {"e_t": float(metrics.translation_error(c2w, gt)), "e_r": float(metrics.rotation_error_deg(c2w, gt)),
+         "f1": f1["f1"], "precision": f1["precision"], "recall": f1["recall"], "n_vis_gt": f1["n_gt"],
+         "n_vis_pred": f1["n_pred"], "target_fraction": frac, "in_collision": collide,
+         "violation": metrics.constraint_violation(frac, collide)}
+  return row, (r if keep_render else None)
+
+
+def cases_by_scene(source, limit: int | None) -> "collections.OrderedDict[str, list[int]]":
+  groups: collections.OrderedDict[str, list[int]] = collections.OrderedDict()
+  for i in range(len(source) if limit is None else min(limit, len(source))):
+    groups.setdefault(source.scene_id(i), []).append(i)
+  return groups
+
+
+def run(methods: dict[str, Callable], data_dir: str, split: str, out_dir: str, limit: int | None = None,
+        n_plots: int = 6, progress: bool = True) -> dict[str, dict]:
+  """Evaluates every method on the split; writes OUT (module docstring); returns {method: summary}."""
+  from tqdm import tqdm
+
+  from ipjax.data import records
+  from ipjax.data.synthetic import load_scene
+  try:
+    source = records.open_split(data_dir, split)
+  except (FileNotFoundError, KeyError, ValueError) as e:
+    raise EvalError(f"--data {data_dir}: {str(e).strip(chr(39))}") from None
+  groups = cases_by_scene(source, limit)
+  n = sum(len(v) for v in groups.values())
+  if n == 0:
+    raise EvalError(f"--data {data_dir}: split {split!r} has no samples")
+  os.makedirs(out_dir, exist_ok=True)
+  rows: dict[str, list[dict]] = {m: [] for m in methods}
+  gallery = []
+  bar = tqdm(total=n * len(methods), desc="evaluate", unit="pred", disable=not progress, dynamic_ncols=True)
+  for scene_id, idx in groups.items():
+    try:
+      scene, occ = load_scene(data_dir, scene_id)
+    except FileNotFoundError as e:
+      raise EvalError(str(e)) from None
+    grid = metrics.SceneGrid(occ)  # once per scene
+    for i in idx:
+      sample = source.get(i)
+      case = Case(sample, scene, grid)
+      vis_gt = grid.visible(sample.cam_to_world[-1], sample.intrinsics[-1], sample.frame_size)
+      keep = len(gallery) < n_plots
+      shots = {}
+      for name, method in methods.items():
+        t0 = time.perf_counter()
+        c2w, info = method(case)
+        wall = time.perf_counter() - t0
+        row, r = score(case, np.asarray(c2w, np.float64), vis_gt, keep_render=keep)
+        row = {"method": name, "sample_id": sample.sample_id, "scene_id": scene_id,
+               "num_context": sample.num_context, "instruction": sample.instruction["text"],
+               "target_visible_in_start": sample.meta.get("target_visible_in_start"),
+               **row, "time_s": info.pop("time_s", wall), **info,
+               "cam_to_world": np.asarray(c2w).tolist(), "gt_cam_to_world": sample.cam_to_world[-1].tolist()}
+        rows[name].append(row)
+        if keep:
+          rgb = r.rgb if r is not None else np.zeros(sample.frame_size + (3,), np.uint8)
+          shots[name] = (rgb, row, np.nan_to_num(np.asarray(c2w, np.float64)))
+        bar.update(1)
+      if keep:
+        gallery.append((sample, scene, shots))
+  bar.close()
+  summaries = {}
+  for name, method in methods.items():
+    d = os.path.join(out_dir, name)
+    os.makedirs(d, exist_ok=True)
+    with open(os.path.join(d, "cases.jsonl"), "w") as f:
+      for row in rows[name]:
+        f.write(json.dumps(row) + "\n")
+    summaries[name] = summarize(rows[name], label=getattr(method, "label", name), data_dir=data_dir, split=split,
+                                time_includes_vlm=getattr(method, "includes_vlm", None))
+    with open(os.path.join(d, "summary.json"), "w") as f:
+      json.dump(summaries[name], f, indent=2)
+  write_table(out_dir)
+  plot_metrics(out_dir)
+  if gallery:
+    plot_cases(os.path.join(out_dir, "cases.png"), gallery, list(methods))
+  return summaries
+
+
+def summarize(rows: list[dict], label: str, data_dir: str, split: str, time_includes_vlm=None) -> dict:
+  """Mean and 95% percentile bootstrap interval of every table metric over the cases."""
+  out = {"label": label, "data": os.path.abspath(data_dir), "split": split, "n": len(rows),
+         "time_includes_vlm": time_includes_vlm,
+         "constants": {"k": metrics.K_MATCH, "vis_width": metrics.VIS_WIDTH, "max_range_m": metrics.MAX_RANGE,
+                       "depth_tol_voxels": metrics.DEPTH_TOL_VOXELS, "collision_radius_m": metrics.COLLISION_RADIUS,
+                       "target_visible_fraction": metrics.TARGET_VISIBLE_FRACTION,
+                       "bootstrap_resamples": metrics.BOOTSTRAP_RESAMPLES, "level": metrics.BOOTSTRAP_LEVEL}}
+  for key, _, mult, _ in TABLE_METRICS:
+    ci = metrics.bootstrap_ci([float(r[key]) * mult for r in rows])
+    out[key] = ci
+  out["precision"] = metrics.bootstrap_ci([r["precision"] for r in rows])
+  out["recall"] = metrics.bootstrap_ci([r["recall"] for r in rows])
+  out["non_finite"] = int(sum(bool(r.get("non_finite")) for r in rows))
+  out["collision_rate_pct"] = 100.0 * float(np.mean([r["in_collision"] for r in rows]))
+  out["target_missed_pct"] = 100.0 * float(np.mean([r["target_fraction"] < metrics.TARGET_VISIBLE_FRACTION
+                                                   for r in rows]))
+  return out
+
+
+# ================================================================================ table and plots
+
+def load_summaries(out_dir: str) -> dict[str, dict]:
+  order = {"model": 0, "nbv": 1, "start": 2}
+  found = {}
+  for name in sorted(os.listdir(out_dir), key=lambda n: (order.get(n, 0.5), n)):
+    path = os.path.join(out_dir, name, "summary.json")
+    if os.path.isfile(path):
+      with open(path) as f:
+        found[name] = json.load(f)
+  return found
+
+
+def format_table(summaries: dict[str, dict]) -> str:
+  head = "| Method | " + " | ".join(t for _, t, _, _ in TABLE_METRICS) + " | N |"
+  lines = [head, "|" + "---|" * (len(TABLE_METRICS) + 2)]
+  for name, s in summaries.items():
+    cells = []
+    for key, _, _, digits in TABLE_METRICS:
+      c = s[key]
+      cells.append(f"{c['mean']:.{digits}f} ± {c['half_width']:.{digits}f}" if math.isfinite(c["mean"]) else "n/a")
+    lines.append(f"| {s['label']} | " + " | ".join(cells) + f" | {s['n']} |")
+  splits = sorted({f"{s['data']} ({s['split']})" for s in summaries.values()})
+  notes = [f"Mean ± conservative half-width of the 95% percentile bootstrap interval "
+           f"({metrics.BOOTSTRAP_RESAMPLES} resamples) over test cases; data: {', '.join(splits)}.",
+           f"F1: voxel matching with k = {metrics.K_MATCH} voxels; CV: target under "
+           f"{100 * metrics.TARGET_VISIBLE_FRACTION:.1f}% of the rendered view or the camera within "
+           f"{metrics.COLLISION_RADIUS} m of occupied space."]
+  vlm = [s["label"] for s in summaries.values() if s.get("time_includes_vlm") is False]
+  if vlm:
+    notes.append(f"Time of {', '.join(vlm)}: the geometric forward only (VLM KV precomputed).")
+  return "\n".join(lines) + "\n\n" + "\n".join(notes) + "\n"
+
+
+def write_table(out_dir: str) -> str:
+  summaries = load_summaries(out_dir)
+  text = format_table(summaries)
+  with open(os.path.join(out_dir, "table.md"), "w") as f:
+    f.write(text)
+  with open(os.path.join(out_dir, "table.json"), "w") as f:
+    json.dump(summaries, f, indent=2)
+  return text
+
+
+def plot_metrics(out_dir: str) -> None:
+  from ipjax import plots
+  summaries = load_summaries(out_dir)
+  plt = plots.pyplot()
+  fig, axes = plt.subplots(1, len(TABLE_METRICS), figsize=(3.0 * len(TABLE_METRICS), 3.0))
+  names = list(summaries)
+  colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+  for ax, (key, title, _, _) in zip(axes, TABLE_METRICS):
+    means = [summaries[n][key]["mean"] for n in names]
+    err = [[max(summaries[n][key]["mean"] - summaries[n][key]["lo"], 0) for n in names],
+           [max(summaries[n][key]["hi"] - summaries[n][key]["mean"], 0) for n in names]]
+    ax.bar(range(len(names)), means, yerr=err, capsize=3, color=colours[:len(names)])
+    ax.set_xticks(range(len(names)))
+    ax.set_xticklabels([summaries[n]["label"] for n in names], rotation=30, ha="right", fontsize=7)
+    ax.set_title(title, fontsize=9)
+    ax.grid(axis="y", alpha=0.3)
+  plots.save(fig, os.path.join(out_dir, "metrics.png"))
+
+
+def plot_cases(path: str, gallery, methods: list[str]) -> None:
+  """One row per case: start, ground-truth target, each method's rendered view, a top-down map."""
+  from ipjax import plots
+  plt = plots.pyplot()
+  cols = 3 + len(methods)
+  fig, axes = plt.subplots(len(gallery), cols, figsize=(2.6 * cols, 2.3 * len(gallery)), squeeze=False)
+  colours = {"gt": "tab:green", "start": "tab:blue"}
+  palette = ["tab:red", "tab:purple", "tab:brown", "tab:olive"]
+  for r, (sample, scene, shots) in enumerate(gallery):
+    ax = axes[r]
+    ax[0].imshow(sample.images[0])
+    ax[0].set_title(f"start ({sample.num_context} ctx)", fontsize=7)
+    ax[1].imshow(sample.images[-1])
+    ax[1].set_title("target (GT): " + sample.instruction["text"][:38], fontsize=7)
+    for c, name in enumerate(methods):
+      rgb, row, _ = shots[name]
+      ax[2 + c].imshow(rgb)
+      ax[2 + c].set_title(f"{name}: F1 {row['f1']:.2f}" + (" CV" if row["violation"] else ""), fontsize=7)
+    for a in ax[:-1]:
+      a.axis("off")
+    k = sample.intrinsics[0]
+    fov = 2 * math.atan(sample.frame_size[1] / 2 / k[0, 0])
+    boxes = [o.bounds() for o in scene.furniture()]
+    target = [o.instance_id for o in scene.furniture()].index(sample.target_object_id) \
+        if sample.target_object_id in [o.instance_id for o in scene.furniture()] else None
+    plots.room_outline(ax[-1], scene.size, boxes, highlight=target)
+    cams = [(sample.cam_to_world[0], fov, colours["start"], "start" if r == 0 else None),
+            (sample.cam_to_world[-1], fov, colours["gt"], "GT" if r == 0 else None)]
+    cams += [(shots[n][2], fov, palette[c % len(palette)], n if r == 0 else None) for c, n in enumerate(methods)
+             if n != "start"]  # the start baseline is the start camera
+    plots.topdown(ax[-1], cams, (0, 1), ("x (m)", "y (m)"), length=0.5)
+    ax[-1].set_xlim(-1, scene.size[0] + 1)  # predictions far outside the room are off the map
+    ax[-1].set_ylim(-1, scene.size[1] + 1)
+    ax[-1].tick_params(labelsize=6)
+  plots.save(fig, path)
+
+
+# ================================================================================ command line
+
+def build_parser() -> argparse.ArgumentParser:
+  p = argparse.ArgumentParser(prog=f"python -m {PROG}", description=__doc__.split("\n\n")[0],
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--data", required=True, help="data directory with scenes/ (ipjax.data.synthetic output)")
+  p.add_argument("--split", default="test")
+  p.add_argument("--checkpoint", default=None, help="model checkpoint directory (WORKDIR/model)")
+  p.add_argument("--kv", default=None, help="precomputed VLM KV of the data (python -m ipjax.precompute)")
+  p.add_argument("--vlm", default=None, help="local Qwen3-VL folder: compute the KV on the fly instead")
+  p.add_argument("--baseline", action="append", default=[], choices=sorted(BASELINES),
+                 help="a baseline to evaluate too (repeatable)")
+  p.add_argument("--out", required=True, help="output directory (several runs may share it: the table gathers all)")
+  p.add_argument("--name", default="I-Perceive (ipjax)", help="the model's label in the table")
+  p.add_argument("--limit", type=int, default=None, help="evaluate only the first N cases")
+  p.add_argument("--max-frames", type=int, default=None,
+                 help="observed frames given to the model (extra context frames are subsampled; default: all)")
+  p.add_argument("--plots", type=int, default=6, help="cases drawn in cases.png")
+  p.add_argument("--image-width", type=int, default=None, help="override the checkpoint's geometric image width")
+  p.add_argument("--threads", type=int, default=0, help="torch CPU threads for the VLM (0: torch's default)")
+  p.add_argument("--quiet", action="store_true", help="no progress bar")
+  return p
+
+
+def main(argv=None) -> int:
+  from ipjax.data.kv_store import KVError
+  from ipjax.data.schema import SampleError
+  from ipjax.inference import InputError
+  a = build_parser().parse_args(argv)
+  try:
+    if not a.checkpoint and not a.baseline:
+      raise EvalError("nothing to evaluate: give --checkpoint and/or --baseline")
+    if a.kv and a.vlm:
+      raise EvalError("give --kv or --vlm, not both")
+    if a.limit is not None and a.limit < 1:
+      raise EvalError("--limit must be positive")
+    methods: dict[str, Callable] = {}
+    if a.checkpoint:
+      methods["model"] = make_model_method(a)
+    for b in a.baseline:
+      methods[b] = BASELINES[b]()
+    summaries = run(methods, a.data, a.split, a.out, a.limit, a.plots, progress=not a.quiet)
+  except (EvalError, SampleError, KVError, InputError) as e:
+    print(f"{PROG}: error: {e}", file=sys.stderr)
+    return 2
+  with open(os.path.join(a.out, "table.md")) as f:
+    print(f.read())
+  for name, s in summaries.items():
+    print(f"{name}: {s['n']} cases -> {os.path.join(a.out, name, 'cases.jsonl')}")
+  return 0
+
+
+def make_model_method(a: argparse.Namespace) -> ModelMethod:
+  import dataclasses
+
+  from ipjax.data.schema import SampleError
+  from ipjax.inference import CheckpointError, InputError, Predictor, load_model, load_vlm, read_settings
+  try:
+    if a.threads:
+      import torch
+      torch.set_num_threads(a.threads)
+    settings = read_settings(a.checkpoint) if os.path.isdir(a.checkpoint) else None
+    if settings is None:
+      raise CheckpointError(f"{a.checkpoint}: no such checkpoint directory")
+    if a.image_width:
+      settings = dataclasses.replace(settings, image_width=a.image_width)
+    model, cfg = load_model(a.checkpoint)
+    vlm = load_vlm(a.vlm, cfg, settings) if a.vlm else None
+    return ModelMethod(Predictor(model, cfg, settings, vlm), kv_dir=a.kv, max_frames=a.max_frames, label=a.name)
+  except (CheckpointError, InputError, SampleError) as e:
+    raise EvalError(f"--checkpoint {a.checkpoint}: {e}") from None
+
+
+if __name__ == "__main__":
+  sys.exit(main())
