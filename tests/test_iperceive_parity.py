@@ -20,7 +20,7 @@ import torch
 
 from convert import torch_losses as TL
 from convert.iperceive import key_maps
-from convert.mapping import torch_to_flax
+from convert.mapping import flax_to_torch, torch_to_flax
 from convert.torch_iperceive import IPerceiveReference, perturbed_state_dict
 from ipjax import losses as L
 from ipjax.model.config import IPerceiveConfig
@@ -29,6 +29,7 @@ from ipjax.model.iperceive import IPerceive
 from tests.parity_utils import random_images, rel_l2
 
 TOL = 1e-5
+GRAD_TOL = 1e-4
 FORWARD = jax.jit(lambda m, x, f, kv: m(x, f, kv))
 
 
@@ -227,3 +228,88 @@ def test_loss_terms_match_reference(results, sparse_depth):
   for k in ("mask", "mask_bce", "heatmap", "visibility", "coord"):
     assert float(t_none[k]) == 0.0 and float(j_none[k]) == 0.0, k
   assert rel_l2(j_none["total"], t_none["total"].numpy()) <= TOL
+
+
+# ----------------------------------------------------------------------------------------------- gradients
+
+# Gradients that are zero in exact arithmetic (the heatmap is a softmax, so a constant shift of its logits,
+# which is all these biases can do, changes nothing); both sides hold rounding noise there.
+ZERO_GRADIENTS = ("grounding_head.heatmap.bias", "grounding_head.norm.bias")
+
+
+def torch_grads(module: torch.nn.Module) -> dict[str, np.ndarray]:
+  return {k: (p.grad.numpy().copy() if p.grad is not None else np.zeros(tuple(p.shape), np.float32))
+          for k, p in module.named_parameters()}
+
+
+def check_gradients(got: dict, want: dict, min_fraction: float) -> None:
+  scale = np.sqrt(sum(float(np.sum(np.square(v, dtype=np.float64))) for v in want.values()))
+  for k in ZERO_GRADIENTS:
+    if k in want:
+      assert np.linalg.norm(got[k]) < 1e-5 * scale and np.linalg.norm(want[k]) < 1e-5 * scale, k
+  errors = {k: rel_l2(got[k], want[k]) for k in want if k not in ZERO_GRADIENTS and np.any(want[k])}
+  assert len(errors) >= min_fraction * len(want)
+  # Backpropagation through the perturbed (large-LayerScale) network amplifies float32 rounding: the
+  # earliest blocks' gradients differ by up to ~3e-5 where the outputs differ by ~1e-6.
+  assert max(errors.values()) <= GRAD_TOL, {k: f"{v:.1e}" for k, v in errors.items() if v > GRAD_TOL}
+  assert all(not np.any(got[k]) for k in want if not np.any(want[k]))  # e.g. DINOv2's unused mask_token
+
+
+@pytest.mark.slow
+def test_gradients_match_reference_without_camera_loss():
+  """Every parameter's gradient of the training loss (camera term off, see the next test), one frame."""
+  from flax import nnx
+
+  case = CASES["one_frame"]
+  ref, model = pair(case.cfg)
+  images, mask, kv = make_inputs(case, seed=3)
+  patch = case.cfg.geometry.patch_size
+  with torch.no_grad():
+    batch = loss_batch(ref(*torch_inputs(images, mask, kv)), seed=4, patch=patch)
+  cfg = L.LossConfig(camera=0.0)
+  graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+
+  def loss(params):
+    return L.total_loss(nnx.merge(graphdef, params, rest)(images, mask, kv), batch, cfg, patch)[0]
+
+  grads = jax.jit(jax.grad(loss))(params)
+  flat = {tuple(str(p) for p in path): np.asarray(v) for path, v in nnx.to_flat_state(grads)}
+  ref.zero_grad(set_to_none=True)
+  total, _ = TL.total_loss(ref(*torch_inputs(images, mask, kv)), {k: torch.from_numpy(v) for k, v in batch.items()},
+                           cfg, patch)
+  total.backward()
+  key_map, _ = key_maps(case.cfg)
+  check_gradients(flax_to_torch(key_map, flat), torch_grads(ref), min_fraction=0.8)  # camera head: no gradient
+
+
+@pytest.mark.xfail(strict=True, reason="ipjax/model/camera_head.py: gradients flow through the accumulated pose "
+                   "of earlier refinement stages; VGGT detaches it (raw = raw.detach() before each later stage); "
+                   "see /work/notes/iperceive_issues.md")
+def test_camera_head_gradients_match_vggt():
+  """The camera loss's gradient through the camera head alone (cheap: the head on random tokens)."""
+  from flax import nnx
+  case = CASES["one_frame"]
+  ref, model = pair(case.cfg)
+  rng = np.random.default_rng(5)
+  c2 = 2 * case.cfg.geometry.embed_dim
+  tokens = rng.normal(size=(2, 3, 4, c2)).astype(np.float32)  # only token 0 (the camera token) is read
+  gt = rng.normal(size=(2, 3, 9)).astype(np.float32)
+  frames = np.array([[True, True, True], [True, False, True]])
+  cfg = L.LossConfig()
+  graphdef, params, rest = nnx.split(model.camera_head, nnx.Param, ...)
+
+  def loss(params, tokens):
+    poses = nnx.merge(graphdef, params, rest)(tokens, frames)
+    return L.camera_loss(poses, gt, frames, cfg)["camera"]
+
+  g_params, g_tokens = jax.jit(jax.grad(loss, argnums=(0, 1)))(params, tokens)
+  head = ref.camera_head
+  head.zero_grad(set_to_none=True)
+  t_tokens = torch.from_numpy(tokens).requires_grad_(True)
+  TL.camera_loss(head(t_tokens, torch.from_numpy(frames)), torch.from_numpy(gt), torch.from_numpy(frames),
+                 cfg)["camera"].backward()
+  assert rel_l2(g_tokens, t_tokens.grad.numpy()) <= GRAD_TOL
+  head_maps = [m for m in key_maps(case.cfg)[0] if m.torch_key.startswith("camera_head.")]
+  flat = {("camera_head",) + tuple(str(p) for p in path): np.asarray(v) for path, v in nnx.to_flat_state(g_params)}
+  got = {k.removeprefix("camera_head."): v for k, v in flax_to_torch(head_maps, flat).items()}
+  check_gradients(got, torch_grads(head), min_fraction=0.95)
