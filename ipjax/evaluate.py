@@ -12,7 +12,8 @@ with the synthetic renderer at the sample's resolution and intrinsics (the robot
 method), and the metrics are computed (`ipjax.metrics`): e_t (m), e_r (deg), voxel-matching F1
 (k = 2), constraint violation (target not visible in the render, or a collision), and the method's
 runtime (the model: VLM KV when computed on the fly plus the geometric forward, compilation
-excluded; baselines: their wall time).
+excluded; baselines: their wall time). The model gets as many observed frames as it was trained with
+(`--max-frames` to change it; extra context frames are subsampled evenly, as the loader does).
 
 Writes into OUT: `<method>/cases.jsonl` (one line per case), `<method>/summary.json` (means with
 95% bootstrap intervals, 10,000 resamples), `table.md` / `table.json` (every method evaluated into
@@ -55,7 +56,9 @@ class ModelMethod:
   def __init__(self, predictor, kv_dir: str | None = None, max_frames: int | None = None,
                label: str = "I-Perceive (ipjax)"):
     from ipjax.data.kv_store import KVStore
-    self.predictor, self.max_frames, self.label = predictor, max_frames, label
+    self.predictor, self.label = predictor, label
+    # Observed frames per case: the training setting unless given (extra context frames are subsampled evenly).
+    self.max_frames = max_frames or predictor.settings.max_frames
     self.kv = None
     if kv_dir is not None:
       try:
@@ -289,6 +292,7 @@ def plot_cases(path: str, gallery, methods: list[str]) -> None:
     cams += [(shots[n][2], fov, palette[c % len(palette)], n if r == 0 else None) for c, n in enumerate(methods)
              if n != "start"]  # the start baseline is the start camera
     plots.topdown(ax[-1], cams, (0, 1), ("x (m)", "y (m)"), length=0.5)
+    ax[-1].set_aspect("equal", adjustable="box")
     ax[-1].set_xlim(-1, scene.size[0] + 1)  # predictions far outside the room are off the map
     ax[-1].set_ylim(-1, scene.size[1] + 1)
     ax[-1].tick_params(labelsize=6)
@@ -311,7 +315,8 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--name", default="I-Perceive (ipjax)", help="the model's label in the table")
   p.add_argument("--limit", type=int, default=None, help="evaluate only the first N cases")
   p.add_argument("--max-frames", type=int, default=None,
-                 help="observed frames given to the model (extra context frames are subsampled; default: all)")
+                 help="observed frames given to the model, extra context frames subsampled evenly (default: what "
+                      "the model was trained with, from the run's config; all when unknown)")
   p.add_argument("--plots", type=int, default=6, help="cases drawn in cases.png")
   p.add_argument("--image-width", type=int, default=None, help="override the checkpoint's geometric image width")
   p.add_argument("--threads", type=int, default=0, help="torch CPU threads for the VLM (0: torch's default)")

@@ -8,7 +8,7 @@
 A checkpoint directory is what `convert.iperceive.save_checkpoint` writes (the trainer writes one to
 WORKDIR/model): an Orbax parameter checkpoint plus `model_config.json`. How images are prepared must
 match training, so the preprocessing settings (`InferenceSettings`: the geometric image width and the
-VLM's token budget per frame) are read from, in order: `inference.json` in the checkpoint directory
+VLM's token budget per frame, the observed frames per sample in training) are read from, in order: `inference.json` in the checkpoint directory
 (`write_settings`), the trainer's resolved `config.json` in its parent (WORKDIR/config.json), else
 the paper's defaults (518 px, 64-256 VLM tokens); command-line flags override them.
 
@@ -119,6 +119,7 @@ class InferenceSettings:
   max_height: int | None = None  # None: image_width (taller frames are centre-cropped)
   vlm_max_tokens: int = 256  # VLM image policy: token budget per frame
   vlm_min_tokens: int = 64  # and its floor
+  max_frames: int | None = None  # observed frames the model was trained with (evaluation's default), None: all
   source: str = "defaults"  # where they were read from (informational)
 
   def to_json(self) -> dict:
@@ -150,7 +151,8 @@ def read_settings(checkpoint_dir: str) -> InferenceSettings:
     return InferenceSettings(image_width=int(data.get("image_width", d.image_width)),
                              max_height=data.get("max_height", d.max_height),
                              vlm_max_tokens=int(vlm.get("max_tokens", d.vlm_max_tokens)),
-                             vlm_min_tokens=int(vlm.get("min_tokens", d.vlm_min_tokens)), source=trainer)
+                             vlm_min_tokens=int(vlm.get("min_tokens", d.vlm_min_tokens)),
+                             max_frames=data.get("max_frames", d.max_frames), source=trainer)
   return InferenceSettings()
 
 
@@ -374,7 +376,8 @@ class Predictor:
   def batch(self, samples: Sequence[Sample], kvs: Sequence[SampleKV] | None,
             max_frames: int | None = None) -> dict[str, np.ndarray]:
     """The loader's per-sample transform (`pipeline.prepare`, evaluation mode) stacked into one batch."""
-    max_frames = max_frames or max(s.num_observed for s in samples)
+    most = max(s.num_observed for s in samples)
+    max_frames = min(max_frames, most) if max_frames else most  # subsample beyond it, never pad to it
     cfg = self.data_config(max_frames, kvs)
     rng = np.random.default_rng(0)  # unused without augmentation (and by context subsampling in evaluation)
     exs = [pipeline.prepare(s, cfg, rng, train=False, kv=None if kvs is None else kvs[i])

@@ -80,6 +80,30 @@ def test_model_rows_are_the_predictors_world_poses(evaluated, dirs):
     assert r["time_s"] == pytest.approx(r["geometric_s"]) and r["vlm_s"] == 0.0  # KV precomputed
 
 
+def test_model_errors_agree_with_the_trainers_on_loader_batches(evaluated, dirs):
+  """Independent path: the training loader, the trainer's adapter and its own pose errors (normalised
+  units, times the batch scale) give the evaluator's e_t and e_r."""
+  import jax
+
+  from ipjax.data.pipeline import device_batch, make_loader
+  from ipjax.inference import MODEL_KEYS, load_model
+  from ipjax.train import model_inputs, pose_errors
+  _, _, rows = evaluated
+  model, _ = load_model(dirs["ckpt"])
+  forward = jax.jit(lambda b: model(*model_inputs(b, 14))["target_pose_enc"])
+  cfg = dict(sources=[dict(path=dirs["data"], kv=dirs["kv"])], batch_size=1, max_frames=2, image_width=112,
+             load_kv=True, max_image_tokens=4, max_text_tokens=128, augment=False, shuffle=False, repeat=False,
+             num_workers=0)
+  by_id = {r["sample_id"]: r for r in rows["model"]}
+  with make_loader(cfg, "test") as loader:
+    for batch in loader:
+      b = device_batch(batch)
+      e = pose_errors(forward({k: b[k] for k in MODEL_KEYS}), b)
+      r = by_id[str(batch["sample_id"][0])]
+      assert r["e_r"] == pytest.approx(float(e["target_r_err_deg"]), abs=1e-3)
+      assert r["e_t"] == pytest.approx(float(e["target_t_err"]) * float(batch["scale"][0]), rel=1e-4, abs=1e-5)
+
+
 def test_outputs_table_and_plots(evaluated, dirs, capsys):
   out, _, _ = evaluated
   with open(os.path.join(out, "table.md")) as f:

@@ -63,9 +63,10 @@ def test_settings_come_from_the_checkpoint_then_the_trainer_config(tmp_path):
   ckpt.mkdir(parents=True)
   assert I.read_settings(str(ckpt)) == I.InferenceSettings()
   with open(tmp_path / "run" / "config.json", "w") as f:  # what ipjax.train writes into WORKDIR
-    json.dump({"data": {"image_width": 112, "max_height": None}, "vlm": {"max_tokens": 16, "min_tokens": 4}}, f)
+    json.dump({"data": {"image_width": 112, "max_height": None, "max_frames": 3},
+               "vlm": {"max_tokens": 16, "min_tokens": 4}}, f)
   s = I.read_settings(str(ckpt))
-  assert (s.image_width, s.max_height, s.vlm_max_tokens, s.vlm_min_tokens) == (112, None, 16, 4)
+  assert (s.image_width, s.max_height, s.vlm_max_tokens, s.vlm_min_tokens, s.max_frames) == (112, None, 16, 4, 3)
   I.write_settings(str(ckpt), I.InferenceSettings(image_width=224, vlm_max_tokens=32, vlm_min_tokens=8))
   s = I.read_settings(str(ckpt))
   assert (s.image_width, s.vlm_max_tokens, s.vlm_min_tokens) == (224, 32, 8) and s.source.endswith("inference.json")
