@@ -82,3 +82,47 @@ def load_into(model: nnx.Module, params: Mapping[tuple[str, ...], object]) -> No
     if tuple(value.shape) != tuple(var.shape):
       raise ValueError(f"{'.'.join(map(str, path))}: checkpoint shape {tuple(value.shape)} vs model {tuple(var.shape)}")
     var.set_value(jax.numpy.asarray(value, var.dtype))  # replaces abstract leaves too
+
+
+class TrainCheckpoints:
+  """Training checkpoints: asynchronous Orbax saves every `every` steps, the last `keep` kept.
+
+  Each holds the train state (trainable params, optimizer state, step, RNG) and the data iterator
+  state (JSON). `restore_latest` restores the newest complete checkpoint into the current state's
+  shapes and shardings; one that fails to restore (partial or corrupt) is reported and the previous
+  one is tried. (Orbax writes into a temporary directory and renames it when complete, so an
+  interrupted save never looks like a checkpoint.)
+  """
+
+  def __init__(self, directory: str, every: int, keep: int, async_save: bool = True):
+    self.every = every
+    options = ocp.CheckpointManagerOptions(max_to_keep=keep, save_interval_steps=every,
+                                           enable_async_checkpointing=async_save, create=True)
+    self.manager = ocp.CheckpointManager(os.path.abspath(directory), options=options)
+
+  def save(self, step: int, state, data_state: dict, force: bool = False) -> bool:
+    if not force and step % self.every:
+      return False
+    if step in self.manager.all_steps():
+      return False
+    return self.manager.save(step, args=ocp.args.Composite(
+        state=ocp.args.StandardSave(state), data=ocp.args.JsonSave(data_state)), force=force)
+
+  def restore_latest(self, state_like, shardings) -> tuple[object, dict] | None:
+    """(state, data_state) of the newest usable checkpoint, or None when there is none."""
+    abstract = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), state_like, shardings)
+    for step in sorted(self.manager.all_steps(), reverse=True):
+      try:
+        restored = self.manager.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore()))
+        return restored["state"], restored["data"]
+      except Exception as e:  # a corrupt or partial checkpoint: fall back to the previous one
+        print(f"checkpoint at step {step} is unusable ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
+              f"trying the previous one", flush=True)
+    return None
+
+  def wait(self) -> None:
+    self.manager.wait_until_finished()
+
+  def close(self) -> None:
+    self.manager.close()

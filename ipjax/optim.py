@@ -88,10 +88,11 @@ def make_optimizer(rules: Rules, transforms: Mapping[str, optax.GradientTransfor
 
 
 def split_by_label(flat: Mapping[tuple[str, ...], object], rules: Rules) -> tuple[dict, dict]:
-  """A `{path tuple: array}` dict -> (trainable, frozen) dicts."""
+  """A flat `{path tuple or dotted path: array}` dict -> (trainable, frozen) dicts."""
   train, frozen = {}, {}
   for path, value in flat.items():
-    (frozen if label_of(".".join(map(str, path)), rules) == FROZEN else train)[path] = value
+    name = path if isinstance(path, str) else ".".join(map(str, path))
+    (frozen if label_of(name, rules) == FROZEN else train)[path] = value
   return train, frozen
 
 

@@ -9,6 +9,11 @@ import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+# A persistent compilation cache: tests that build the same program again (training runs that stop
+# and resume, subprocesses) compile it once. Entries are keyed by the program and the jax version.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", "/tmp/ipjax-test-jax-cache")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 import jax  # noqa: E402
 

@@ -1,0 +1,51 @@
+"""Pieces shared by the training configs (configs are Python: `get_config(arg) -> ConfigDict`)."""
+
+from __future__ import annotations
+
+import ml_collections
+
+# Trainability rules: ordered (regex on the dotted parameter path, label); the first match wins.
+# "frozen" parameters get no gradient and no optimizer state (ipjax/optim.py).
+TRAIN_ALL = [(".*", "train")]
+FREEZE_DINO = [(r"^aggregator\.patch_embed\.", "frozen"), (".*", "train")]
+
+
+def base_config() -> ml_collections.ConfigDict:
+  c = ml_collections.ConfigDict()
+  c.seed = 0
+  c.workdir = ""  # --workdir on the command line wins
+  c.model = ml_collections.ConfigDict(dict(
+      size="vggt-1b",            # geometry size: vggt-1b | tiny | bench
+      geometry={},               # GeometryConfig overrides
+      iperceive={},              # IPerceiveConfig overrides (fusion layers, heads, ...)
+      dtype="bfloat16",          # compute dtype; parameters stay float32
+      attention="auto",          # ipjax/model/attention.py
+      remat="full",              # none | dots | full
+  ))
+  c.init = ml_collections.ConfigDict(dict(vggt_checkpoint=""))  # Orbax dir from `python -m convert.vggt`
+  c.data = ml_collections.ConfigDict(dict(
+      sources=[],                # [{"path": records dir, "weight": w, "kv": KV dir}, ...]
+      batch_size=8, max_frames=6, image_width=518, patch_size=14, num_workers=4,
+      load_kv=True, max_image_tokens=256, max_text_tokens=64, on_error="skip",
+  ))
+  c.eval_data = ml_collections.ConfigDict(dict(split="val", batches=8))  # batches=0: no evaluation
+  # Built-in dataset: generate synthetic scenes and their KV (with the VLM below) when missing.
+  c.synthetic = ml_collections.ConfigDict(dict(generate=False, dir="", scenes=0, samples_per_scene=8,
+                                               width=128, height=96, workers=2))
+  c.vlm = ml_collections.ConfigDict(dict(path="", tiny_if_missing=False, layers=(8, 15, 23, 35), threads=1,
+                                        max_tokens=256, min_tokens=64))  # image policy (ipjax/vlm/image_policy.py)
+  c.optim = ml_collections.ConfigDict(dict(
+      lr=2e-4, end_lr=1e-8, warmup_steps=8000, weight_decay=0.05, b1=0.9, b2=0.95, clip_norm=1.0,
+      accum_steps=1, trainable=TRAIN_ALL,
+  ))
+  c.schedule = ml_collections.ConfigDict(dict(epochs=5.0, steps=0))  # steps > 0 overrides epochs
+  c.loss = ml_collections.ConfigDict(dict(camera=1.0, depth=1.0, point=1.0, heatmap=1.0, visibility=0.5,
+                                          coord=1.0, mask=1.0))
+  c.mesh = ml_collections.ConfigDict(dict(data=-1, fsdp=1, tensor=1))
+  c.ckpt = ml_collections.ConfigDict(dict(every=1000, keep=3, async_save=True))
+  c.log = ml_collections.ConfigDict(dict(every=10, eval_every=5000, progress=True, mfu=True))
+  c.nan = ml_collections.ConfigDict(dict(max_consecutive=20))
+  c.peak_flops = 0.0  # per device; 0 = measure an f32 matmul at start
+  # Tests: poison these steps' inputs; raise at a step (a crash); send SIGTERM at a step (preemption).
+  c.debug = ml_collections.ConfigDict(dict(nan_at_steps=(), crash_at_step=-1, sigterm_at_step=-1))
+  return c

@@ -1,0 +1,75 @@
+"""Pre-training (paper section 5.2, appendix C): VLM frozen (its KV precomputed), every head and
+loss on, 5 epochs over the mixed pre-training data, initialised from VGGT-1B when given.
+
+    python -m ipjax.train --config configs/pretrain.py --workdir runs/pretrain \\
+        --config.init.vggt_checkpoint=ckpt/vggt1b --config.data.sources='[...]'
+    python -m ipjax.train --config configs/pretrain.py:tiny --workdir runs/tiny   # CPU, minutes
+    python -m ipjax.train --config configs/pretrain.py:smoke --workdir /tmp/smoke # a few steps
+
+Variants: "" (the paper's recipe), "tiny" (a small model on the built-in synthetic dataset,
+generated with its KV from the tiny random VLM when missing), "smoke" (tiny, a few steps; tests).
+"""
+
+from __future__ import annotations
+
+from configs.common import base_config
+
+
+def get_config(arg: str | None = None):
+  c = base_config()
+  variant = arg or "paper"
+  if variant == "paper":
+    # Real scans (ScanNet, CA-1M) and simulation (HSSD) mixed by weight; paths are the user's.
+    c.data.sources = [dict(path="data/scannet_ca1m", weight=0.7, kv="kv/scannet_ca1m"),
+                      dict(path="data/hssd", weight=0.3, kv="kv/hssd")]
+    c.data.batch_size = 32
+    c.mesh.fsdp = -1
+    c.mesh.data = 1
+    return c
+  if variant not in ("tiny", "smoke"):
+    raise ValueError(f"unknown variant {variant!r}: use '', tiny or smoke")
+
+  c.model.size = "tiny"
+  c.model.dtype = "float32"
+  c.model.remat = "none"
+  c.model.iperceive = dict(fusion_layers=(0, 2), vlm_layers=(8, 35))
+  c.vlm.layers = (8, 35)
+  c.vlm.tiny_if_missing = True
+  c.synthetic.generate = True
+  c.synthetic.dir = "data/synthetic_tiny"
+  c.synthetic.scenes = 24
+  c.synthetic.samples_per_scene = 8
+  c.vlm.path = "data/tiny_vlm"
+  c.vlm.max_tokens, c.vlm.min_tokens = 16, 4
+  c.data.sources = [dict(path="data/synthetic_tiny", weight=1.0, kv="data/synthetic_tiny_kv")]
+  c.data.image_width = 112
+  c.data.max_frames = 3
+  c.data.extra_frames = "subsample"  # the scenes have up to 5 context frames: keep the start and a subset
+  c.data.batch_size = 4
+  c.data.num_workers = 2
+  c.data.max_image_tokens = 16
+  c.data.max_text_tokens = 256
+  c.optim.lr = 1e-3
+  c.optim.warmup_steps = 20
+  c.optim.b2 = 0.999
+  c.schedule.epochs = 0.0
+  c.schedule.steps = 300
+  c.ckpt.every = 100
+  c.log.every = 10
+  c.log.eval_every = 100
+  c.eval_data.batches = 4
+  if variant == "smoke":
+    c.synthetic.dir = "data/synthetic_smoke"
+    c.synthetic.scenes = 6
+    c.synthetic.samples_per_scene = 4
+    c.data.sources = [dict(path="data/synthetic_smoke", weight=1.0, kv="data/synthetic_smoke_kv")]
+    c.data.batch_size = 2
+    c.data.num_workers = 0
+    c.optim.warmup_steps = 2
+    c.schedule.steps = 6
+    c.ckpt.every = 3
+    c.log.every = 1
+    c.log.eval_every = 6
+    c.eval_data.batches = 1
+    c.log.progress = False
+  return c

@@ -1,0 +1,154 @@
+"""The training loop on the smoke config: resume, preemption, NaN guard, frozen parameters, sharding."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from configs.common import FREEZE_DINO
+from configs.pretrain import get_config
+from ipjax import train as T
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def smoke_config(**updates):
+  c = get_config("smoke")
+  c.synthetic.dir = os.path.join(ROOT, "data", "synthetic_smoke")
+  c.vlm.path = os.path.join(ROOT, "data", "tiny_vlm")
+  c.data.sources = [dict(path=c.synthetic.dir, weight=1.0, kv=c.synthetic.dir + "_kv")]
+  c.eval_data.batches = 0  # no evaluation compile in these tests (tests/test_train_cli.py covers it)
+  c.log.mfu = False
+  for key, value in updates.items():
+    node = c
+    *parents, leaf = key.split(".")
+    for p in parents:
+      node = node[p]
+    node[leaf] = value
+  return c
+
+
+def losses_by_step(workdir):
+  """Last logged train loss per step (steps redone after a crash overwrite earlier entries)."""
+  out = {}
+  with open(os.path.join(workdir, "metrics.jsonl")) as f:
+    for line in f:
+      row = json.loads(line)
+      if row["split"] == "train":
+        out[row["step"]] = (row["total"], row["grad_norm"])
+  return out
+
+
+@pytest.mark.slow
+def test_preempt_crash_corruption_and_resume_give_bit_identical_losses(tmp_path, capsys):
+  """One uninterrupted run against one that is preempted (SIGTERM), killed (no save), and then finds
+  its newest checkpoint damaged: the per-step losses are the same floats."""
+  straight = str(tmp_path / "straight")
+  T.train(smoke_config(), straight)
+  resumed = str(tmp_path / "resumed")
+  # SIGTERM during step 2: a checkpoint at step 2, clean exit.
+  T.train(smoke_config(**{"debug.sigterm_at_step": 1}), resumed)
+  ckpt = os.path.join(resumed, "checkpoints")
+  assert os.path.isdir(os.path.join(ckpt, "2"))
+  # Resumed from step 2, then killed during step 5 (no save): the periodic checkpoint of step 3 remains.
+  with pytest.raises(RuntimeError, match="debug crash"):
+    T.train(smoke_config(**{"debug.crash_at_step": 4}), resumed)
+  assert sorted(int(d) for d in os.listdir(ckpt) if d.isdigit()) == [2, 3]
+  # The newest checkpoint loses its array data (a disk that lost files): reported, step 2 used.
+  for root, _, files in os.walk(os.path.join(ckpt, "3", "state")):
+    for name in files:
+      if "ocdbt" in root or name.startswith("ocdbt"):
+        os.remove(os.path.join(root, name))
+  capsys.readouterr()
+  T.train(smoke_config(), resumed)
+  out = capsys.readouterr().out
+  assert "checkpoint at step 3 is unusable" in out and "resumed from step 2" in out
+  want, got = losses_by_step(straight), losses_by_step(resumed)
+  assert sorted(got) == sorted(want) == list(range(1, 7))
+  assert got == want  # bit-identical: same floats
+
+
+@pytest.mark.slow
+def test_nan_guard_skips_and_stops(tmp_path):
+  workdir = str(tmp_path / "nan")
+  with pytest.raises(T.TrainingError, match="2 non-finite steps in a row"):
+    T.train(smoke_config(**{"debug.nan_at_steps": (1, 3, 4), "nan.max_consecutive": 2}), workdir)
+  rows = [json.loads(l) for l in open(os.path.join(workdir, "metrics.jsonl")) if '"train"' in l]
+  assert [r["finite"] for r in rows][:3] == [1.0, 0.0, 1.0]
+  assert rows[2]["skipped_steps"] == 1
+
+
+@pytest.mark.slow
+def test_frozen_parameters_do_not_move_and_have_no_optimizer_state(tmp_path):
+  from ipjax.data.pipeline import make_loader
+  config = smoke_config(**{"optim.trainable": FREEZE_DINO})
+  T.ensure_builtin_data(config)
+  run = T.build(config, str(tmp_path))
+  dino = [k for k in run.frozen]
+  assert dino and all(k.startswith("aggregator.patch_embed.") for k in dino)
+  assert not any(k.startswith("aggregator.patch_embed.") for k in run.state["params"])
+  opt_paths = {jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(run.state["opt"])}
+  assert not any("patch_embed" in p for p in opt_paths)
+  before = {k: np.asarray(v) for k, v in run.frozen.items()}
+  start = {k: np.asarray(v) for k, v in run.state["params"].items()}
+  state = run.state
+  with make_loader(dict(config.data), "train", seed=0) as loader:
+    for _ in range(2):
+      state, metrics = run.train_step(state, run.frozen, T.device_batch(run, next(loader)))
+  assert float(metrics["finite"]) == 1.0
+  for k, v in run.frozen.items():
+    np.testing.assert_array_equal(np.asarray(v), before[k])
+  moved = [k for k, v in state["params"].items() if not np.array_equal(np.asarray(v), start[k])]
+  assert "fusion.q_proj.kernel" in moved and "aggregator.frame_blocks.attn.qkv.kernel" in moved
+
+
+SHARDED = textwrap.dedent("""
+    import os, sys, json
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=8"
+    os.environ["JAX_PLATFORMS"] = "cpu"
+    import jax
+    jax.config.update("jax_default_matmul_precision", "highest")
+    import numpy as np
+    sys.path.insert(0, {root!r})
+    from tests.test_train import smoke_config
+    from ipjax import train as T
+    from ipjax.data.pipeline import make_loader
+    results = {{}}
+    for name, mesh in (("1x1x1", dict(data=1, fsdp=1, tensor=1)), ("2x2x2", dict(data=2, fsdp=2, tensor=2))):
+      config = smoke_config(**{{"data.batch_size": 4}})
+      config.mesh.update(mesh)
+      devices = jax.devices()[:1] if name == "1x1x1" else jax.devices()
+      run = T.build(config, "/tmp", devices=devices)
+      state, losses = run.state, []
+      with make_loader(dict(config.data), "train", seed=0) as loader:
+        for _ in range(3):
+          state, m = run.train_step(state, run.frozen, T.device_batch(run, next(loader)))
+          losses.append(float(m["total"]))
+      spec = str(run.state_shardings["params"]["aggregator.frame_blocks.mlp.fc1.kernel"].spec)
+      results[name] = dict(losses=losses, spec=spec,
+                           params={{k: np.asarray(v).tolist() for k, v in state["params"].items()
+                                   if k in ("fusion.q_proj.kernel", "aggregator.frame_blocks.mlp.fc1.kernel",
+                                            "camera_head.pose_branch.fc2.bias")}})
+    print(json.dumps(results))
+""")
+
+
+@pytest.mark.slow
+def test_8_devices_2x2x2_match_1_device():
+  """data x fsdp x tensor = 2 x 2 x 2 on 8 fake CPU devices against 1 device: losses and parameters after
+  3 steps agree to float32 reduction-order noise (rtol 1e-4)."""
+  T.ensure_builtin_data(smoke_config())
+  proc = subprocess.run([sys.executable, "-c", SHARDED.format(root=ROOT)], capture_output=True, text=True,
+                        cwd=ROOT, timeout=900)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  res = json.loads(proc.stdout.strip().splitlines()[-1])
+  one, eight = res["1x1x1"], res["2x2x2"]
+  assert "tensor" in eight["spec"] and "fsdp" in eight["spec"], eight["spec"]
+  np.testing.assert_allclose(eight["losses"], one["losses"], rtol=1e-4)
+  for k in one["params"]:
+    np.testing.assert_allclose(np.asarray(eight["params"][k]), np.asarray(one["params"][k]), rtol=1e-4, atol=1e-6)
