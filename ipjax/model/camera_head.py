@@ -2,7 +2,7 @@
 
 tok = token_norm(layer[-1][:, :, 0])                               [B, S, 2C]
 for i in 0..iters-1:
-  e = embed_pose(empty_pose_tokens) if i == 0 else embed_pose(stop_gradient(raw))
+  raw = stop_gradient(raw) (i > 0); e = embed_pose(empty_pose_tokens) if i == 0 else embed_pose(raw)
   shift, scale, gate = poseLN_modulation(e)                         (in that order)
   y = gate * (adaln_norm(tok) * (1 + scale) + shift) + tok
   y = trunk(y)                                                       (attention across the S frames)
@@ -79,7 +79,10 @@ class CameraHead(nnx.Module):
       if raw is None:
         e = self.embed_pose(jnp.broadcast_to(self.empty_pose_tokens[...], tok.shape[:2] + (9,)))
       else:
-        e = self.embed_pose(jax.lax.stop_gradient(raw))
+        # As VGGT: the accumulated pose is detached before each later stage, so stage i's loss
+        # reaches only stage i's refinement (and the trunk), not the earlier stages' deltas.
+        raw = jax.lax.stop_gradient(raw)
+        e = self.embed_pose(raw)
       shift, scale, gate = self.poseLN_modulation(e)
       y = gate * (normed * (1 + scale) + shift) + tok
       y = self._trunk(y, frame_mask)
