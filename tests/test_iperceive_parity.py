@@ -282,9 +282,6 @@ def test_gradients_match_reference_without_camera_loss():
   check_gradients(flax_to_torch(key_map, flat), torch_grads(ref), min_fraction=0.8)  # camera head: no gradient
 
 
-@pytest.mark.xfail(strict=True, reason="ipjax/model/camera_head.py: gradients flow through the accumulated pose "
-                   "of earlier refinement stages; VGGT detaches it (raw = raw.detach() before each later stage); "
-                   "see /work/notes/iperceive_issues.md")
 def test_camera_head_gradients_match_vggt():
   """The camera loss's gradient through the camera head alone (cheap: the head on random tokens)."""
   from flax import nnx
