@@ -69,7 +69,8 @@ def main(argv=None) -> int:
     load_s = time.perf_counter() - t0
     for n in (int(v) for v in a.frames.split(",")):
       images = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(n)]
-      req = Request(images=images, instruction="look at the red chair from its left side", point=(w / 3, h / 2))
+      req = Request(images=images, instruction="look at the red chair from its left side",
+                    point=(w / 3, h / 2))
       sample = request_sample(req)
       predictor.predict([req])  # compiles this shape
       compile_s = predictor.last_compile_s
@@ -78,7 +79,8 @@ def main(argv=None) -> int:
       vlm = time_runs(lambda: predictor.vlm_kv([sample]), a.reps)
       geo = time_runs(lambda: predictor.forward(batch), a.reps)
       total = time_runs(lambda: predictor.predict([req]), a.reps)
-      rows.append({"frames": n, "input": f"{w}x{h}", "model_input": "x".join(map(str, batch["images"].shape[3:1:-1])),
+      model_hw = batch["images"].shape[2:4]
+      rows.append({"frames": n, "input": f"{w}x{h}", "model_input": f"{model_hw[1]}x{model_hw[0]}",
                    "vlm_ms": round(1e3 * vlm["median_s"], 1), "geometric_ms": round(1e3 * geo["median_s"], 1),
                    "predict_ms": round(1e3 * total["median_s"], 1),
                    "vlm_share": round(vlm["median_s"] / max(total["median_s"], 1e-12), 3),

@@ -91,11 +91,13 @@ class BoxNBV:
     for d in self.DISTANCES:
       for el in np.radians(self.ELEVATIONS_DEG):
         for az in np.arange(self.AZIMUTHS) * (2 * math.pi / self.AZIMUTHS):
-          eye = centre + (radius + d) * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+          direction = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+          eye = centre + (radius + d) * direction
           out.append(geometry.look_at_cam_to_world(eye, centre))
     return np.stack(out)
 
-  def score(self, grid: SceneGrid, c2w: np.ndarray, k: np.ndarray, hw: tuple[int, int], points: np.ndarray) -> float:
+  def score(self, grid: SceneGrid, c2w: np.ndarray, k: np.ndarray, hw: tuple[int, int],
+            points: np.ndarray) -> float:
     """Share of the target surface points seen from the camera (frustum and line of sight)."""
     w2c = geometry.invert_rigid(c2w)
     pc = points @ w2c[:3, :3].T + w2c[:3, 3]

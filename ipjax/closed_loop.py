@@ -1,7 +1,8 @@
 """Closed-loop active perception in the synthetic scenes (paper section 6.3, appendix F).
 
     python -m ipjax.closed_loop --checkpoint runs/tiny/model --vlm data/tiny_vlm \\
-        --data data/synthetic_tiny --split test --baseline start --baseline nbv --steps 5 --out eval/closed_loop
+        --data data/synthetic_tiny --split test --baseline start --baseline nbv --steps 5 \\
+        --out eval/closed_loop
 
 Protocol, per test case (by default those whose target is out of view at the start, as in the paper):
 the context frames are removed, so every method starts from the start image alone. Iteration 0
@@ -83,7 +84,8 @@ class ExecutionWrapper:
     self.repeats = 0
 
   def feasible(self, centre: np.ndarray) -> bool:
-    return bool(MIN_EYE_HEIGHT <= centre[2] <= MAX_EYE_HEIGHT and not self.grid.in_collision(centre, self.radius))
+    in_band = MIN_EYE_HEIGHT <= centre[2] <= MAX_EYE_HEIGHT
+    return bool(in_band and not self.grid.in_collision(centre, self.radius))
 
   def correct(self, c2w: np.ndarray) -> tuple[np.ndarray, bool]:
     if np.all(np.isfinite(c2w)) and self.feasible(c2w[:3, 3]):
@@ -134,7 +136,8 @@ class View:
 def loop_sample(sample: Sample, context: list[View]) -> Sample:
   """The case as the method sees it at this iteration: the start frame, the gathered views, and the
   target frame last (supervision only: methods never read it)."""
-  views = [View(sample.images[0], sample.depth[0] if sample.depth is not None else None, sample.cam_to_world[0])]
+  start_depth = sample.depth[0] if sample.depth is not None else None
+  views = [View(sample.images[0], start_depth, sample.cam_to_world[0])]
   views += context[-MAX_CONTEXT:]
   k = sample.intrinsics[0]
   depth = None
@@ -152,7 +155,8 @@ def f1_of(case: Case, c2w: np.ndarray, vis_gt: np.ndarray) -> tuple[float, bool]
   vis = case.grid.visible(c2w, s.intrinsics[-1], s.frame_size)
   r = render(case.scene, c2w, s.intrinsics[-1], s.frame_size, shade=False)
   frac = metrics.target_fraction(r.instance, s.target_object_id)
-  return metrics.voxel_f1(vis_gt, vis)["f1"], metrics.constraint_violation(frac, case.grid.in_collision(c2w[:3, 3]))
+  cv = metrics.constraint_violation(frac, case.grid.in_collision(c2w[:3, 3]))
+  return metrics.voxel_f1(vis_gt, vis)["f1"], cv
 
 
 def run_case(method: Callable, sample: Sample, scene, grid: metrics.SceneGrid, steps: int,
@@ -264,13 +268,13 @@ def format_table(report: dict) -> str:
              f"{report['methods'][n]['f1_per_iteration'][t]['half_width']:.4f}" for n in names]
     lines.append(f"| {t} | " + " | ".join(cells) + " |")
   notes = [f"{report['cases']} cases of {report['data']} ({report['split']}): "
-           + ", ".join(f"{report['methods'][n]['label']} n = {report['methods'][n]['n']}, corrected "
-                       f"{report['methods'][n]['corrected_pct']:.0f}%, explored {report['methods'][n]['explored_pct']:.0f}%"
-                       for n in names) + ".",
+           + ", ".join(f"{m['label']} n = {m['n']}, corrected {m['corrected_pct']:.0f}%, explored "
+                       f"{m['explored_pct']:.0f}%" for m in (report["methods"][n] for n in names)) + ".",
            "Iteration 0 is the start view; mean ± half-width of the 95% bootstrap interval."]
   if "oracle_full_context_f1" in report:
     o = report["oracle_full_context_f1"]
-    notes.append(f"Model with the dataset's full context (open loop): F1 {o['mean']:.4f} ± {o['half_width']:.4f}.")
+    notes.append(f"Model with the dataset's full context (open loop): F1 {o['mean']:.4f} ± "
+                 f"{o['half_width']:.4f}.")
   return "\n".join(lines) + "\n\n" + "\n".join(notes) + "\n"
 
 
@@ -290,7 +294,8 @@ def write_outputs(out_dir: str, report: dict, episodes: dict, methods: dict) -> 
     ax.plot(range(steps + 1), mean, "o-", label=m["label"])
     ax.fill_between(range(steps + 1), lo, hi, alpha=0.2)
   if "oracle_full_context_f1" in report:
-    ax.axhline(report["oracle_full_context_f1"]["mean"], ls="--", color="k", lw=1, label="model, full context")
+    ax.axhline(report["oracle_full_context_f1"]["mean"], ls="--", color="k", lw=1,
+               label="model, full context")
   ax.set_xlabel("iteration")
   ax.set_ylabel("voxel-matching F1")
   ax.grid(alpha=0.3)
@@ -319,7 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--data", required=True, help="data directory with scenes/ (ipjax.data.synthetic output)")
   p.add_argument("--split", default="test")
   p.add_argument("--checkpoint", default=None, help="model checkpoint directory (WORKDIR/model)")
-  p.add_argument("--vlm", default=None, help="local Qwen3-VL folder (the KV of new views is computed on the fly)")
+  p.add_argument("--vlm", default=None, help="local Qwen3-VL folder (KV of new views, on the fly)")
   p.add_argument("--baseline", action="append", default=[], choices=sorted(BASELINES), help="repeatable")
   p.add_argument("--steps", type=int, default=5, help="iterations after the start view")
   p.add_argument("--cases", choices=("hidden", "all"), default="hidden",
@@ -351,7 +356,8 @@ def main(argv=None) -> int:
       if a.threads:
         import torch
         torch.set_num_threads(a.threads)
-      methods["model"] = oracle = ModelMethod(Predictor.from_checkpoint(a.checkpoint, vlm_path=a.vlm), label=a.name)
+      predictor = Predictor.from_checkpoint(a.checkpoint, vlm_path=a.vlm)
+      methods["model"] = oracle = ModelMethod(predictor, label=a.name)
     for b in a.baseline:
       methods[b] = BASELINES[b]()
     report = run(methods, a.data, a.split, a.out, a.steps, a.cases, a.limit, oracle, progress=not a.quiet)

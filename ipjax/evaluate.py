@@ -57,7 +57,7 @@ class ModelMethod:
                label: str = "I-Perceive (ipjax)"):
     from ipjax.data.kv_store import KVStore
     self.predictor, self.label = predictor, label
-    # Observed frames per case: the training setting unless given (extra context frames are subsampled evenly).
+    # Observed frames per case: the training setting unless given (extra context subsampled evenly).
     self.max_frames = max_frames or predictor.settings.max_frames
     self.kv = None
     if kv_dir is not None:
@@ -67,9 +67,11 @@ class ModelMethod:
         raise EvalError(f"--kv {kv_dir}: {e}") from None
       want = tuple(predictor.cfg.vlm_layers)
       if self.kv.layers and self.kv.layers != want:
-        raise EvalError(f"--kv {kv_dir}: holds VLM layers {list(self.kv.layers)}, the model reads {list(want)}")
+        raise EvalError(f"--kv {kv_dir}: holds VLM layers {list(self.kv.layers)}, the model reads "
+                        f"{list(want)}")
     elif predictor.needs_kv and predictor.vlm is None:
-      raise EvalError("the model fuses VLM keys and values: give --kv (precomputed) or --vlm (computed on the fly)")
+      raise EvalError("the model fuses VLM keys and values: give --kv (precomputed) or --vlm (computed on "
+                      "the fly)")
     self.includes_vlm = self.kv is None and predictor.needs_kv
 
   def __call__(self, case: Case) -> tuple[np.ndarray, dict]:
@@ -77,8 +79,9 @@ class ModelMethod:
     kvs = [self.kv.get(s.sample_id)] if self.kv is not None else None
     [p] = self.predictor.predict_samples([s], kvs=kvs, max_frames=self.max_frames)
     t = p["timings"]
-    return p["cam_to_world"], {"time_s": t["vlm"] + t["geometric"], "vlm_s": t["vlm"], "geometric_s": t["geometric"],
-                               "compile_s": t["compile"], "fov_pred_deg": list(p["fov_deg"]), "scale": p["scale"]}
+    return p["cam_to_world"], {"time_s": t["vlm"] + t["geometric"], "vlm_s": t["vlm"],
+                               "geometric_s": t["geometric"], "compile_s": t["compile"],
+                               "fov_pred_deg": list(p["fov_deg"]), "scale": p["scale"]}
 
 
 # ================================================================================ scoring
@@ -89,8 +92,9 @@ def score(case: Case, c2w: np.ndarray, vis_gt: np.ndarray, keep_render: bool = F
   s = case.sample
   gt, k, hw = s.cam_to_world[-1], s.intrinsics[-1], s.frame_size
   if not np.all(np.isfinite(c2w)):  # a diverged prediction: a failure on every count, never a crash
-    row = {"e_t": math.nan, "e_r": math.nan, "f1": 0.0, "precision": 0.0, "recall": 0.0, "n_vis_gt": len(vis_gt),
-           "n_vis_pred": 0, "target_fraction": 0.0, "in_collision": True, "violation": True, "non_finite": True}
+    row = {"e_t": math.nan, "e_r": math.nan, "f1": 0.0, "precision": 0.0, "recall": 0.0,
+           "n_vis_gt": len(vis_gt), "n_vis_pred": 0, "target_fraction": 0.0, "in_collision": True,
+           "violation": True, "non_finite": True}
     return row, None
   vis = case.grid.visible(c2w, k, hw)
   f1 = metrics.voxel_f1(vis_gt, vis)
@@ -167,8 +171,8 @@ def run(methods: dict[str, Callable], data_dir: str, split: str, out_dir: str, l
     with open(os.path.join(d, "cases.jsonl"), "w") as f:
       for row in rows[name]:
         f.write(json.dumps(row) + "\n")
-    summaries[name] = summarize(rows[name], label=getattr(method, "label", name), data_dir=data_dir, split=split,
-                                time_includes_vlm=getattr(method, "includes_vlm", None))
+    summaries[name] = summarize(rows[name], label=getattr(method, "label", name), data_dir=data_dir,
+                                split=split, time_includes_vlm=getattr(method, "includes_vlm", None))
     with open(os.path.join(d, "summary.json"), "w") as f:
       json.dump(summaries[name], f, indent=2)
   write_table(out_dir)
@@ -183,7 +187,8 @@ def summarize(rows: list[dict], label: str, data_dir: str, split: str, time_incl
   out = {"label": label, "data": os.path.abspath(data_dir), "split": split, "n": len(rows),
          "time_includes_vlm": time_includes_vlm,
          "constants": {"k": metrics.K_MATCH, "vis_width": metrics.VIS_WIDTH, "max_range_m": metrics.MAX_RANGE,
-                       "depth_tol_voxels": metrics.DEPTH_TOL_VOXELS, "collision_radius_m": metrics.COLLISION_RADIUS,
+                       "depth_tol_voxels": metrics.DEPTH_TOL_VOXELS,
+                       "collision_radius_m": metrics.COLLISION_RADIUS,
                        "target_visible_fraction": metrics.TARGET_VISIBLE_FRACTION,
                        "bootstrap_resamples": metrics.BOOTSTRAP_RESAMPLES, "level": metrics.BOOTSTRAP_LEVEL}}
   for key, _, mult, _ in TABLE_METRICS:
@@ -218,7 +223,8 @@ def format_table(summaries: dict[str, dict]) -> str:
     cells = []
     for key, _, _, digits in TABLE_METRICS:
       c = s[key]
-      cells.append(f"{c['mean']:.{digits}f} ± {c['half_width']:.{digits}f}" if math.isfinite(c["mean"]) else "n/a")
+      finite = math.isfinite(c["mean"])
+      cells.append(f"{c['mean']:.{digits}f} ± {c['half_width']:.{digits}f}" if finite else "n/a")
     lines.append(f"| {s['label']} | " + " | ".join(cells) + f" | {s['n']} |")
   splits = sorted({f"{s['data']} ({s['split']})" for s in summaries.values()})
   notes = [f"Mean ± conservative half-width of the 95% percentile bootstrap interval "
@@ -289,8 +295,8 @@ def plot_cases(path: str, gallery, methods: list[str]) -> None:
     plots.room_outline(ax[-1], scene.size, boxes, highlight=target)
     cams = [(sample.cam_to_world[0], fov, colours["start"], "start" if r == 0 else None),
             (sample.cam_to_world[-1], fov, colours["gt"], "GT" if r == 0 else None)]
-    cams += [(shots[n][2], fov, palette[c % len(palette)], n if r == 0 else None) for c, n in enumerate(methods)
-             if n != "start"]  # the start baseline is the start camera
+    cams += [(shots[n][2], fov, palette[c % len(palette)], n if r == 0 else None)
+             for c, n in enumerate(methods) if n != "start"]  # the start baseline is the start camera
     plots.topdown(ax[-1], cams, (0, 1), ("x (m)", "y (m)"), length=0.5)
     ax[-1].set_aspect("equal", adjustable="box")
     ax[-1].set_xlim(-1, scene.size[0] + 1)  # predictions far outside the room are off the map
@@ -311,14 +317,14 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--vlm", default=None, help="local Qwen3-VL folder: compute the KV on the fly instead")
   p.add_argument("--baseline", action="append", default=[], choices=sorted(BASELINES),
                  help="a baseline to evaluate too (repeatable)")
-  p.add_argument("--out", required=True, help="output directory (several runs may share it: the table gathers all)")
+  p.add_argument("--out", required=True, help="output directory (runs may share it: the table gathers all)")
   p.add_argument("--name", default="I-Perceive (ipjax)", help="the model's label in the table")
   p.add_argument("--limit", type=int, default=None, help="evaluate only the first N cases")
   p.add_argument("--max-frames", type=int, default=None,
-                 help="observed frames given to the model, extra context frames subsampled evenly (default: what "
-                      "the model was trained with, from the run's config; all when unknown)")
+                 help="observed frames given to the model, extra context frames subsampled evenly (default: "
+                      "what the model was trained with, from the run's config; all when unknown)")
   p.add_argument("--plots", type=int, default=6, help="cases drawn in cases.png")
-  p.add_argument("--image-width", type=int, default=None, help="override the checkpoint's geometric image width")
+  p.add_argument("--image-width", type=int, default=None, help="override the checkpoint's image width")
   p.add_argument("--threads", type=int, default=0, help="torch CPU threads for the VLM (0: torch's default)")
   p.add_argument("--quiet", action="store_true", help="no progress bar")
   return p
@@ -368,7 +374,8 @@ def make_model_method(a: argparse.Namespace) -> ModelMethod:
       settings = dataclasses.replace(settings, image_width=a.image_width)
     model, cfg = load_model(a.checkpoint)
     vlm = load_vlm(a.vlm, cfg, settings) if a.vlm else None
-    return ModelMethod(Predictor(model, cfg, settings, vlm), kv_dir=a.kv, max_frames=a.max_frames, label=a.name)
+    return ModelMethod(Predictor(model, cfg, settings, vlm), kv_dir=a.kv, max_frames=a.max_frames,
+                       label=a.name)
   except (CheckpointError, InputError, SampleError) as e:
     raise EvalError(f"--checkpoint {a.checkpoint}: {e}") from None
 

@@ -7,8 +7,9 @@
 
 A checkpoint directory is what `convert.iperceive.save_checkpoint` writes (the trainer writes one to
 WORKDIR/model): an Orbax parameter checkpoint plus `model_config.json`. How images are prepared must
-match training, so the preprocessing settings (`InferenceSettings`: the geometric image width and the
-VLM's token budget per frame, the observed frames per sample in training) are read from, in order: `inference.json` in the checkpoint directory
+match training, so the preprocessing settings (`InferenceSettings`: the geometric image width, the
+VLM's token budget per frame, the observed frames per sample in training) are read from, in order:
+`inference.json` in the checkpoint directory
 (`write_settings`), the trainer's resolved `config.json` in its parent (WORKDIR/config.json), else
 the paper's defaults (518 px, 64-256 VLM tokens); command-line flags override them.
 
@@ -56,8 +57,8 @@ SETTINGS_FILE = "inference.json"
 TEXT_BUCKET = 128  # instruction KV is padded to a multiple of this, so few shapes compile
 DEFAULT_FOV_DEG = 60.0  # horizontal FoV assumed for the placeholder intrinsics when none are given
 # Batch keys the model reads (the rest of a loader batch is supervision or host-only).
-MODEL_KEYS = ("images", "frame_mask", "crop_box", "kv_image_k", "kv_image_v", "kv_image_mask", "kv_image_grid",
-              "kv_text_k", "kv_text_v", "kv_text_mask")
+MODEL_KEYS = ("images", "frame_mask", "crop_box", "kv_image_k", "kv_image_v", "kv_image_mask",
+              "kv_image_grid", "kv_text_k", "kv_text_v", "kv_text_mask")
 
 
 class CheckpointError(ValueError):
@@ -106,7 +107,8 @@ def load_model(checkpoint_dir: str, dtype=jnp.float32) -> tuple[IPerceive, IPerc
   try:
     check_params(params, nnx.state(abstract_iperceive(cfg), nnx.Param))
   except ConversionError as e:
-    raise CheckpointError(f"{checkpoint_dir}: {str(e).splitlines()[0]} {' '.join(str(e).split())[:300]}") from None
+    detail = " ".join(str(e).split())[:300]
+    raise CheckpointError(f"{checkpoint_dir}: {detail}") from None
   model = from_params(lambda rngs: IPerceive(cfg, dtype=dtype, rngs=rngs), params)
   return model, cfg
 
@@ -119,7 +121,7 @@ class InferenceSettings:
   max_height: int | None = None  # None: image_width (taller frames are centre-cropped)
   vlm_max_tokens: int = 256  # VLM image policy: token budget per frame
   vlm_min_tokens: int = 64  # and its floor
-  max_frames: int | None = None  # observed frames the model was trained with (evaluation's default), None: all
+  max_frames: int | None = None  # observed frames in training (evaluation's default); None: all
   source: str = "defaults"  # where they were read from (informational)
 
   def to_json(self) -> dict:
@@ -248,7 +250,8 @@ def check_request(req: Request) -> None:
                                        f"{list(getattr(im, 'shape', []))}")
     if im.shape[:2] != images[0].shape[:2]:
       raise InputError(f"images[{i}]", f"size {im.shape[1]}x{im.shape[0]} differs from the start image's "
-                                       f"{images[0].shape[1]}x{images[0].shape[0]}; all images must have one size")
+                                       f"{images[0].shape[1]}x{images[0].shape[0]}; all images must have one "
+                                       "size")
   h, w = images[0].shape[:2]
   if not isinstance(req.instruction, str) or not req.instruction.strip():
     raise InputError("instruction", "empty instruction")
@@ -259,7 +262,8 @@ def check_request(req: Request) -> None:
   if req.start_depth is not None:
     d = np.asarray(req.start_depth)
     if d.ndim != 2 or not np.issubdtype(d.dtype, np.floating):
-      raise InputError("start_depth", f"must be a float [H, W] depth map in metres, got {d.dtype} {list(d.shape)}")
+      raise InputError("start_depth", f"must be a float [H, W] depth map in metres, got {d.dtype} "
+                                      f"{list(d.shape)}")
     if abs(d.shape[1] / d.shape[0] - w / h) > 0.01 * (w / h):
       raise InputError("start_depth", f"{d.shape[1]}x{d.shape[0]} has another aspect ratio than the "
                                       f"{w}x{h} images")
@@ -276,8 +280,10 @@ def check_request(req: Request) -> None:
     if c.shape != (4, 4) or not np.all(np.isfinite(c)):
       raise InputError("start_pose", "must be a finite 4x4 camera-to-world matrix")
     r = c[:3, :3]
-    if np.abs(r @ r.T - np.eye(3)).max() > 1e-4 or np.linalg.det(r) < 0 or np.abs(c[3] - [0, 0, 0, 1]).max() > 1e-6:
-      raise InputError("start_pose", "rotation is not orthonormal with det +1, or the last row is not [0, 0, 0, 1]")
+    if (np.abs(r @ r.T - np.eye(3)).max() > 1e-4 or np.linalg.det(r) < 0
+        or np.abs(c[3] - [0, 0, 0, 1]).max() > 1e-6):
+      raise InputError("start_pose", "rotation is not orthonormal with det +1, or the last row is not "
+                                     "[0, 0, 0, 1]")
 
 
 def request_sample(req: Request, index: int = 0) -> Sample:
@@ -310,12 +316,13 @@ class Predictor:
   """A model ready to predict: the jitted forward (compiled once per input shape), the preprocessing
   settings, and optionally the VLM for on-the-fly KV."""
 
-  def __init__(self, model: IPerceive, cfg: IPerceiveConfig, settings: InferenceSettings = InferenceSettings(),
-               vlm=None):
+  def __init__(self, model: IPerceive, cfg: IPerceiveConfig,
+               settings: InferenceSettings = InferenceSettings(), vlm=None):
     self.cfg, self.settings, self.vlm = cfg, settings, vlm
     self.patch = cfg.geometry.patch_size
     if settings.image_width % self.patch:
-      raise CheckpointError(f"image width {settings.image_width} is not a multiple of the patch size {self.patch}")
+      raise CheckpointError(f"image width {settings.image_width} is not a multiple of the patch size "
+                            f"{self.patch}")
     graphdef, self._state = nnx.split(model)
     patch = self.patch
     from ipjax.train import model_inputs
@@ -332,8 +339,9 @@ class Predictor:
     self.last_compile_s = 0.0
 
   @classmethod
-  def from_checkpoint(cls, checkpoint_dir: str, vlm_path: str | None = None, settings: InferenceSettings | None = None,
-                      vlm_device: str = "cpu", vlm_dtype: str = "fp32", dtype=jnp.float32) -> "Predictor":
+  def from_checkpoint(cls, checkpoint_dir: str, vlm_path: str | None = None,
+                      settings: InferenceSettings | None = None, vlm_device: str = "cpu",
+                      vlm_dtype: str = "fp32", dtype=jnp.float32) -> "Predictor":
     model, cfg = load_model(checkpoint_dir, dtype=dtype)
     settings = settings or read_settings(checkpoint_dir)
     vlm = load_vlm(vlm_path, cfg, settings, vlm_device, vlm_dtype) if vlm_path else None
@@ -353,15 +361,16 @@ class Predictor:
                 max_image_tokens=max(kv.num_image_tokens for kv in kvs),
                 max_text_tokens=_bucket(max(kv.num_text_tokens for kv in kvs), TEXT_BUCKET))
     return pipeline.DataConfig(sources=(pipeline.Source("<memory>", kv="<memory>"),), batch_size=1,
-                               max_frames=max_frames, image_width=self.settings.image_width, patch_size=self.patch,
-                               max_height=self.settings.max_height, augment=False, shuffle=False, repeat=False,
-                               num_workers=0, extra_frames="subsample", **kw)
+                               max_frames=max_frames, image_width=self.settings.image_width,
+                               patch_size=self.patch, max_height=self.settings.max_height, augment=False,
+                               shuffle=False, repeat=False, num_workers=0, extra_frames="subsample", **kw)
 
   def vlm_kv(self, samples: Sequence[Sample]) -> tuple[list[SampleKV], float]:
     """KV of the samples' observed frames and instructions from the VLM (one forward), and its seconds."""
     from ipjax.vlm import hf_kv
     if self.vlm is None:
-      raise InputError("vlm", "the model fuses VLM keys and values: give a VLM folder (--vlm) or precomputed KV")
+      raise InputError("vlm", "the model fuses VLM keys and values: give a VLM folder (--vlm) or "
+                              "precomputed KV")
     for s in samples:
       why = hf_kv.check_instruction(self.vlm.processor, s.instruction_json())
       if why:
@@ -409,7 +418,8 @@ class Predictor:
     return (list(kvs) if kvs is not None else None), 0.0
 
   def _decode(self, pose_enc: np.ndarray, hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Pose encodings [..., 9] at model size hw -> (camera-to-world [..., 4, 4] in normalised units, fov [..., 2])."""
+    """Pose encodings [..., 9] at model size hw -> (camera-to-world [..., 4, 4] in normalised units,
+    (fov_w, fov_h) [..., 2] in radians)."""
     with np.errstate(divide="ignore"):  # intrinsics of a zero FoV are not used here
       w2c, _ = geometry.pose_encoding_to_extri_intri(np.asarray(pose_enc, np.float64), hw)
     return geometry.extrinsics_to_cam_to_world(w2c), np.stack([pose_enc[..., 8], pose_enc[..., 7]], -1)
@@ -522,8 +532,9 @@ def load_vlm(path: str, cfg: IPerceiveConfig, settings: InferenceSettings, devic
     raise InputError("vlm", f"{path}: cannot load the model ({e})") from None
   except hf_kv.VLMError as e:
     raise InputError("vlm", str(e)) from None
-  if max(cfg.vlm_layers) >= vlm.num_layers or (vlm.kv_heads, vlm.head_dim) != (cfg.vlm_kv_heads, cfg.vlm_head_dim):
-    raise InputError("vlm", f"{path}: {vlm.num_layers} layers with {vlm.kv_heads} KV heads of {vlm.head_dim}, but the "
-                            f"model reads layers {list(cfg.vlm_layers)} with {cfg.vlm_kv_heads} heads of "
-                            f"{cfg.vlm_head_dim}")
+  shape = (vlm.kv_heads, vlm.head_dim)
+  if max(cfg.vlm_layers) >= vlm.num_layers or shape != (cfg.vlm_kv_heads, cfg.vlm_head_dim):
+    raise InputError("vlm", f"{path}: {vlm.num_layers} layers with {vlm.kv_heads} KV heads of "
+                            f"{vlm.head_dim}, but the model reads layers {list(cfg.vlm_layers)} with "
+                            f"{cfg.vlm_kv_heads} heads of {cfg.vlm_head_dim}")
   return vlm

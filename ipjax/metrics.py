@@ -247,4 +247,5 @@ def bootstrap_ci(values, n_resamples: int = BOOTSTRAP_RESAMPLES, level: float = 
   alpha = (1 - level) / 2
   lo, hi = np.quantile(means, [alpha, 1 - alpha])
   mean = float(x.mean())
-  return {"mean": mean, "lo": float(lo), "hi": float(hi), "half_width": float(max(mean - lo, hi - mean)), "n": n}
+  half = float(max(mean - lo, hi - mean))
+  return {"mean": mean, "lo": float(lo), "hi": float(hi), "half_width": half, "n": n}

@@ -21,24 +21,25 @@ def pyplot():
   return plt
 
 
-def draw_camera(ax, c2w: np.ndarray, fov_w_rad: float | None, axes: tuple[int, int], color: str, label: str | None,
-                length: float = 0.5) -> None:
+def draw_camera(ax, c2w: np.ndarray, fov_w_rad: float | None, axes: tuple[int, int], color: str,
+                label: str | None, length: float = 0.5) -> None:
   """One camera on a top-down axis: centre, wedge of the horizontal FoV (when finite) and the optical axis."""
   c2w = np.asarray(c2w, np.float64)
   a, b = axes
   centre = c2w[:3, 3]
   fwd = c2w[:3, :3] @ np.array([0.0, 0.0, 1.0])
   ax.plot(centre[a], centre[b], "o", color=color, ms=5, label=label)
-  ax.plot(centre[a] + length * fwd[a], centre[b] + length * fwd[b], alpha=0.0)  # so the limits include the tip
-  ax.annotate("", xy=(centre[a] + length * fwd[a], centre[b] + length * fwd[b]), xytext=(centre[a], centre[b]),
+  tip = (centre[a] + length * fwd[a], centre[b] + length * fwd[b])
+  ax.plot(*tip, alpha=0.0)  # so the axis limits include the arrow's tip
+  ax.annotate("", xy=tip, xytext=(centre[a], centre[b]),
               arrowprops=dict(arrowstyle="->", color=color, lw=1.5))
   if fov_w_rad is not None and math.isfinite(fov_w_rad) and 0 < fov_w_rad < math.pi:
     t = math.tan(fov_w_rad / 2)
     for side in (-1.0, 1.0):
       d = c2w[:3, :3] @ np.array([side * t, 0.0, 1.0])
       d = d / max(np.linalg.norm(d[[a, b]]), 1e-9)
-      ax.plot([centre[a], centre[a] + length * d[a]], [centre[b], centre[b] + length * d[b]], "-", color=color,
-              lw=0.8, alpha=0.7)
+      ax.plot([centre[a], centre[a] + length * d[a]], [centre[b], centre[b] + length * d[b]], "-",
+              color=color, lw=0.8, alpha=0.7)
 
 
 def topdown(ax, cameras: Sequence[tuple[np.ndarray, float | None, str, str | None]], axes: tuple[int, int],

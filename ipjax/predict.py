@@ -62,24 +62,27 @@ def read_depth(path: str, units_per_metre: float) -> np.ndarray:
     except ValueError as e:
       raise UsageError(f"--start-depth {path}: cannot read it as .npy ({e})") from None
     if d.ndim != 2 or not np.issubdtype(d.dtype, np.floating):
-      raise UsageError(f"--start-depth {path}: expected a float [H, W] array in metres, got {d.dtype} {list(d.shape)}")
+      raise UsageError(f"--start-depth {path}: expected a float [H, W] array in metres, got {d.dtype} "
+                       f"{list(d.shape)}")
     return np.where(np.isfinite(d), d, 0.0).astype(np.float32)
   d = cv2.imread(path, cv2.IMREAD_UNCHANGED)
   if d is None:
     raise UsageError(f"--start-depth {path}: cannot read it as an image")
   if d.ndim != 2 or d.dtype != np.uint16:
-    raise UsageError(f"--start-depth {path}: expected a single-channel 16-bit PNG, got {d.dtype} {list(d.shape)}")
+    raise UsageError(f"--start-depth {path}: expected a single-channel 16-bit PNG, got {d.dtype} "
+                     f"{list(d.shape)}")
   return (d.astype(np.float32) / units_per_metre).astype(np.float32)
 
 
 def parse_numbers(text: str, flag: str, count: int | tuple[int, ...]) -> np.ndarray:
   counts = (count,) if isinstance(count, int) else count
+  want = " or ".join(map(str, counts))
   try:
     values = np.array([float(v) for v in text.replace(";", ",").split(",")], np.float64)
   except ValueError:
-    raise UsageError(f"{flag} {text!r}: expected {' or '.join(map(str, counts))} comma-separated numbers") from None
+    raise UsageError(f"{flag} {text!r}: expected {want} comma-separated numbers") from None
   if len(values) not in counts or not np.all(np.isfinite(values)):
-    raise UsageError(f"{flag} {text!r}: expected {' or '.join(map(str, counts))} finite comma-separated numbers")
+    raise UsageError(f"{flag} {text!r}: expected {want} finite comma-separated numbers")
   return values
 
 
@@ -103,18 +106,18 @@ def read_pose(text: str) -> np.ndarray:
 def build_parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(prog=f"python -m {PROG}", description=__doc__.split("\n\n")[0],
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--checkpoint", required=True, help="model checkpoint directory (WORKDIR/model of a training run)")
-  p.add_argument("--vlm", default=None, help="local Qwen3-VL folder for the KV (needed by models with fusion)")
+  p.add_argument("--checkpoint", required=True, help="model checkpoint directory (WORKDIR/model of a run)")
+  p.add_argument("--vlm", default=None, help="local Qwen3-VL folder for the KV (models with fusion need it)")
   p.add_argument("--images", nargs="+", required=True, help="start image, then 0-5 context images")
   p.add_argument("--instruction", required=True)
-  p.add_argument("--point", default=None, help="x,y: a pixel of the start image that disambiguates the target")
+  p.add_argument("--point", default=None, help="x,y: a start-image pixel that disambiguates the target")
   p.add_argument("--start-depth", default=None, help="start-image depth: 16-bit PNG or float .npy in metres")
-  p.add_argument("--depth-scale", type=float, default=1000.0, help="PNG depth units per metre (1000: millimetres)")
+  p.add_argument("--depth-scale", type=float, default=1000.0, help="PNG depth units per metre (1000: mm)")
   p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy of the images, in pixels")
   p.add_argument("--start-pose", default=None, help="start camera-to-world: 16 numbers row-major, or a file")
   p.add_argument("--plot", default=None, help="PNG of the inputs and a top-down view of the cameras")
   p.add_argument("--out", default=None, help="write the result JSON here")
-  p.add_argument("--image-width", type=int, default=None, help="override the checkpoint's geometric image width")
+  p.add_argument("--image-width", type=int, default=None, help="override the checkpoint's image width")
   p.add_argument("--vlm-max-tokens", type=int, default=None, help="override the VLM token budget per frame")
   p.add_argument("--vlm-min-tokens", type=int, default=None, help="override the VLM token floor per frame")
   p.add_argument("--vlm-device", default="cpu", help="torch device of the VLM: cpu, cuda, cuda:N")
@@ -211,14 +214,16 @@ def main(argv=None) -> int:
     settings = settings_for(a)
     model, cfg = load_model(a.checkpoint)
     if cfg.fusion_layers and not a.vlm:
-      raise UsageError(f"--vlm is required: the model fuses VLM keys and values at layers {list(cfg.fusion_layers)}")
+      raise UsageError(f"--vlm is required: the model fuses VLM keys and values at layers "
+                       f"{list(cfg.fusion_layers)}")
     vlm = load_vlm(a.vlm, cfg, settings, a.vlm_device, a.vlm_dtype) if a.vlm else None
     predictor = Predictor(model, cfg, settings, vlm)
     [pred] = predictor.predict([req])
   except (UsageError, CheckpointError, InputError) as e:
     print(f"{PROG}: error: {e}", file=sys.stderr)
     return 2
-  result = {"instruction": a.instruction, "images": list(a.images), "point": list(req.point) if req.point else None,
+  result = {"instruction": a.instruction, "images": list(a.images),
+            "point": list(req.point) if req.point else None,
             "checkpoint": a.checkpoint, "settings": {**settings.to_json(), "source": settings.source},
             **pred.to_json()}
   text = compact_json(result)

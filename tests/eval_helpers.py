@@ -20,7 +20,8 @@ def tiny_model_config() -> IPerceiveConfig:
 
 def random_params(cfg: IPerceiveConfig, seed: int = 0) -> dict[tuple[str, ...], np.ndarray]:
   """Random parameters drawn in numpy (no jitted initialisation to compile): unit norm scales, zero
-  biases, fan-in scaled kernels (so activations stay O(1) and the depth head's exp finite), LayerScale and fusion gates at 0.1 (so the KV changes the output)."""
+  biases, fan-in scaled kernels (so activations stay O(1) and the depth head's exp finite), LayerScale
+  and fusion gates at 0.1 (so the KV changes the output)."""
   from ipjax.model.init import abstract
   from ipjax.model.iperceive import IPerceive
   from ipjax.params import params_of, undotted
@@ -55,17 +56,19 @@ def write_checkpoint(directory: str, cfg: IPerceiveConfig | None = None, seed: i
 def write_dataset(directory: str, scenes: int = 3, samples_per_scene: int = 2, seed: int = 0) -> str:
   """Small synthetic data (64x48 frames, 0-1 context frames); scenes 1.. are the test split."""
   from ipjax.data import synthetic
-  rc = synthetic.main(["--out", directory, "--scenes", str(scenes), "--samples-per-scene", str(samples_per_scene),
-                       "--width", "64", "--height", "48", "--max-context", "1", "--workers", "1", "--seed", str(seed),
-                       "--val-frac", "0", "--test-frac", str((scenes - 1) / scenes - 1e-6)])
+  rc = synthetic.main(["--out", directory, "--scenes", str(scenes), "--samples-per-scene",
+                       str(samples_per_scene), "--width", "64", "--height", "48", "--max-context", "1",
+                       "--workers", "1", "--seed", str(seed), "--val-frac", "0",
+                       "--test-frac", str((scenes - 1) / scenes - 1e-6)])
   assert rc == 0
   return directory
 
 
 def write_kv(data_dir: str, vlm_dir: str, out: str) -> str:
   from ipjax import precompute
-  rc = precompute.main(["--vlm", vlm_dir, "--data", data_dir, "--out", out, "--layers", LAYERS, "--dtype", "fp32",
-                        "--threads", "1", "--max-vlm-tokens", str(TINY_SETTINGS.vlm_max_tokens),
+  rc = precompute.main(["--vlm", vlm_dir, "--data", data_dir, "--out", out, "--layers", LAYERS,
+                        "--dtype", "fp32", "--threads", "1",
+                        "--max-vlm-tokens", str(TINY_SETTINGS.vlm_max_tokens),
                         "--min-vlm-tokens", str(TINY_SETTINGS.vlm_min_tokens), "--quiet"])
   assert rc == 0
   return out

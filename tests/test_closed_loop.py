@@ -59,7 +59,8 @@ def test_exploration_turns_a_repeated_view(room):
   np.testing.assert_array_equal(ex.scored, view)  # the iteration is scored on the proposal itself
   np.testing.assert_allclose(ex.observed[:3, 3], view[:3, 3])
   assert M.rotation_error_deg(ex.observed, view) == pytest.approx(wrapper.explore_deg, abs=1e-6)
-  assert ex.observed[:3, :3][2] @ np.array([0, 0, 1.0]) == pytest.approx(view[:3, :3][2] @ np.array([0, 0, 1.0]))
+  # A turn about the up axis keeps how far the camera looks up or down.
+  assert ex.observed[2, 2] == pytest.approx(view[2, 2], abs=1e-12)
   new = wrapper(view, [geometry.look_at_cam_to_world(np.array([1.0, 3.0, 1.2]), np.array([1.0, 0.0, 1.2]))])
   assert not new.explored and new.observed is new.scored
 
@@ -90,6 +91,7 @@ def test_episodes_of_an_oracle_and_the_start_pose(dirs):
   assert s.num_observed == 6 and [int(im[0, 0, 0]) for im in s.images[1:-1]] == [2, 3, 4, 5, 6]
 
 
+@pytest.mark.slow
 def test_closed_loop_run_with_the_model(dirs, tmp_path):
   out = str(tmp_path / "loop")
   model = ModelMethod(H.shared_predictor(dirs["ckpt"], dirs["vlm"]))

@@ -57,7 +57,7 @@ def test_oracle_is_perfect_and_start_pose_errors_are_hand_computed(evaluated, di
     cos = (np.trace(c0[:3, :3].T @ ct[:3, :3]) - 1) / 2
     assert r["e_r"] == pytest.approx(math.degrees(math.acos(np.clip(cos, -1, 1))), abs=1e-6)
     assert r["target_visible_in_start"] == s.meta["target_visible_in_start"]
-    assert (r["target_fraction"] > 0) == s.meta["target_visible_in_start"]  # the start view is the start frame
+    assert (r["target_fraction"] > 0) == s.meta["target_visible_in_start"]  # the start view is frame 0
   o = summaries["oracle"]
   assert o["f1"]["mean"] == 1.0 and o["violation"]["mean"] == 0.0 and o["e_t"]["half_width"] == 0.0
   for name, s in summaries.items():  # the summary is the bootstrap of the per-case rows
@@ -92,8 +92,8 @@ def test_model_errors_agree_with_the_trainers_on_loader_batches(evaluated, dirs)
   model, _ = load_model(dirs["ckpt"])
   forward = jax.jit(lambda b: model(*model_inputs(b, 14))["target_pose_enc"])
   cfg = dict(sources=[dict(path=dirs["data"], kv=dirs["kv"])], batch_size=1, max_frames=2, image_width=112,
-             load_kv=True, max_image_tokens=4, max_text_tokens=128, augment=False, shuffle=False, repeat=False,
-             num_workers=0)
+             load_kv=True, max_image_tokens=4, max_text_tokens=128, augment=False, shuffle=False,
+             repeat=False, num_workers=0)
   by_id = {r["sample_id"]: r for r in rows["model"]}
   with make_loader(cfg, "test") as loader:
     for batch in loader:
@@ -101,7 +101,8 @@ def test_model_errors_agree_with_the_trainers_on_loader_batches(evaluated, dirs)
       e = pose_errors(forward({k: b[k] for k in MODEL_KEYS}), b)
       r = by_id[str(batch["sample_id"][0])]
       assert r["e_r"] == pytest.approx(float(e["target_r_err_deg"]), abs=1e-3)
-      assert r["e_t"] == pytest.approx(float(e["target_t_err"]) * float(batch["scale"][0]), rel=1e-4, abs=1e-5)
+      metres = float(e["target_t_err"]) * float(batch["scale"][0])
+      assert r["e_t"] == pytest.approx(metres, rel=1e-4, abs=1e-5)
 
 
 def test_outputs_table_and_plots(evaluated, dirs, capsys):
@@ -114,7 +115,8 @@ def test_outputs_table_and_plots(evaluated, dirs, capsys):
   for name in ("metrics.png", "cases.png"):
     assert os.path.getsize(os.path.join(out, name)) > 10_000
   # A later run into the same directory adds to the table; the CLI prints it.
-  assert evaluate.main(["--data", dirs["data"], "--baseline", "start", "--out", out, "--limit", "2", "--quiet"]) == 0
+  argv = ["--data", dirs["data"], "--baseline", "start", "--out", out, "--limit", "2", "--quiet"]
+  assert evaluate.main(argv) == 0
   printed = capsys.readouterr().out
   assert "GT oracle" in printed and "| 2 |" in printed  # the start baseline now has 2 cases
 
@@ -129,8 +131,9 @@ def test_nbv_picks_the_best_feasible_candidate():
   k = geometry.intrinsics_matrix(f, f, 32, 24)
   start = geometry.look_at_cam_to_world(np.array([5.0, 3.0, 1.5]), np.array([5.5, 3.5, 1.5]))
   from ipjax.data.schema import Sample
-  sample = Sample("t-000", "t", np.zeros((2, 48, 64, 3), np.uint8), np.stack([start, start]), np.stack([k, k]),
-                  {"text": "look at the crate"}, target_object_id=CRATE.instance_id, target_box=CRATE.box())
+  sample = Sample("t-000", "t", np.zeros((2, 48, 64, 3), np.uint8), np.stack([start, start]),
+                  np.stack([k, k]), {"text": "look at the crate"}, target_object_id=CRATE.instance_id,
+                  target_box=CRATE.box())
   nbv = Small()
   chosen, info = nbv(Case(sample, scene, grid))
   points = box_surface_voxels(grid, CRATE.box())

@@ -42,7 +42,8 @@ def camera(eye, target, fov=60.0):
 def grids():
   open_room = scene_with(CRATE)
   walled = scene_with(PARTITION, CRATE)
-  return {"open": (open_room, M.SceneGrid(open_room.occupancy())), "walled": (walled, M.SceneGrid(walled.occupancy()))}
+  return {"open": (open_room, M.SceneGrid(open_room.occupancy())),
+          "walled": (walled, M.SceneGrid(walled.occupancy()))}
 
 
 def test_pose_errors_of_identical_and_known_poses():
@@ -132,8 +133,8 @@ def test_constraint_violation_cases(grids):
 
 def test_ground_truth_views_of_generated_data_pass_the_checks():
   from ipjax.data import synthetic
-  scene, occ, samples = synthetic.generate_scene(3, 1, synthetic.SynthConfig(width=64, height=48, samples_per_scene=2,
-                                                                             max_context=0))
+  cfg = synthetic.SynthConfig(width=64, height=48, samples_per_scene=2, max_context=0)
+  scene, occ, samples = synthetic.generate_scene(3, 1, cfg)
   grid = M.SceneGrid(occ)
   assert samples
   for s in samples:
@@ -163,4 +164,5 @@ def test_bootstrap_interval_covers_the_mean_and_shrinks():
   x = rng.random(17)
   means = x[np.random.default_rng(M.BOOTSTRAP_SEED).integers(0, 17, (M.BOOTSTRAP_RESAMPLES, 17))].mean(1)
   ci = M.bootstrap_ci(x)
-  assert ci["lo"] == pytest.approx(np.quantile(means, 0.025)) and ci["hi"] == pytest.approx(np.quantile(means, 0.975))
+  assert ci["lo"] == pytest.approx(np.quantile(means, 0.025))
+  assert ci["hi"] == pytest.approx(np.quantile(means, 0.975))

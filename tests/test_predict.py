@@ -66,10 +66,12 @@ def test_settings_come_from_the_checkpoint_then_the_trainer_config(tmp_path):
     json.dump({"data": {"image_width": 112, "max_height": None, "max_frames": 3},
                "vlm": {"max_tokens": 16, "min_tokens": 4}}, f)
   s = I.read_settings(str(ckpt))
-  assert (s.image_width, s.max_height, s.vlm_max_tokens, s.vlm_min_tokens, s.max_frames) == (112, None, 16, 4, 3)
+  got = (s.image_width, s.max_height, s.vlm_max_tokens, s.vlm_min_tokens, s.max_frames)
+  assert got == (112, None, 16, 4, 3)
   I.write_settings(str(ckpt), I.InferenceSettings(image_width=224, vlm_max_tokens=32, vlm_min_tokens=8))
   s = I.read_settings(str(ckpt))
-  assert (s.image_width, s.vlm_max_tokens, s.vlm_min_tokens) == (224, 32, 8) and s.source.endswith("inference.json")
+  assert (s.image_width, s.vlm_max_tokens, s.vlm_min_tokens) == (224, 32, 8)
+  assert s.source.endswith("inference.json")
 
 
 def test_batch_equals_single_requests(predictor, samples):
@@ -81,11 +83,12 @@ def test_batch_equals_single_requests(predictor, samples):
     np.testing.assert_allclose(p.cam_to_world, alone.cam_to_world, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(p.fov_deg, alone.fov_deg, rtol=1e-4, atol=1e-5)
     assert p.units == "normalised" and p.scale is None
-    assert p.model_hw == (84, 112) and p.input_hw == a.frame_size  # 64x48 -> width 112, height round(84/14)*14
+    assert p.model_hw == (84, 112) and p.input_hw == a.frame_size  # 64x48 -> 112 wide, round(84/14)*14 high
   np.testing.assert_allclose(batch[1].world_cam_to_world, batch[1].cam_to_world)
   assert np.isfinite(batch[0].cam_to_world).all()
   # Different instructions give different predictions (the KV reaches the target frame).
-  other = predictor.predict([request_of(a, ), I.Request(images=reqs[0].images, instruction="look at the ceiling")])
+  ceiling = I.Request(images=reqs[0].images, instruction="look at the ceiling")
+  other = predictor.predict([request_of(a), ceiling])
   assert np.abs(other[0].cam_to_world - other[1].cam_to_world).max() > 1e-4
 
 
@@ -168,7 +171,8 @@ def files(dirs, samples, tmp_path_factory):
 ])
 def test_cli_bad_input_is_one_line_and_exit_2(files, dirs, capsys, monkeypatch, change, message):
   monkeypatch.chdir(files["dir"])
-  args = {"checkpoint": dirs["ckpt"], "vlm": dirs["vlm"], "images": ["im0.png", "im1.png"], "instruction": "look"}
+  args = {"checkpoint": dirs["ckpt"], "vlm": dirs["vlm"], "images": ["im0.png", "im1.png"],
+          "instruction": "look"}
   args.update(change)
   argv = []
   for k, v in args.items():
