@@ -370,6 +370,9 @@ def make_model_method(a: argparse.Namespace) -> ModelMethod:
     settings = read_settings(a.checkpoint) if os.path.isdir(a.checkpoint) else None
     if settings is None:
       raise CheckpointError(f"{a.checkpoint}: no such checkpoint directory")
+    if settings.source == "defaults":
+      from ipjax.inference import DEFAULTS_NOTE
+      print(DEFAULTS_NOTE, file=sys.stderr)
     if a.image_width:
       settings = dataclasses.replace(settings, image_width=a.image_width)
     model, cfg = load_model(a.checkpoint)

@@ -134,6 +134,10 @@ def write_settings(checkpoint_dir: str, settings: InferenceSettings) -> None:
     json.dump(settings.to_json(), f, indent=2)
 
 
+DEFAULTS_NOTE = ("note: the checkpoint has no inference.json and no run config.json above it; preparing images "
+                 "as the paper does (518 px wide, 64-256 VLM tokens per frame)")
+
+
 def read_settings(checkpoint_dir: str) -> InferenceSettings:
   """The checkpoint's `inference.json`, else the trainer's WORKDIR/config.json above it, else defaults."""
   own = os.path.join(checkpoint_dir, SETTINGS_FILE)

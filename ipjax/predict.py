@@ -212,6 +212,9 @@ def main(argv=None) -> int:
       import torch
       torch.set_num_threads(a.threads)
     settings = settings_for(a)
+    if settings.source == "defaults":
+      from ipjax.inference import DEFAULTS_NOTE
+      print(DEFAULTS_NOTE, file=sys.stderr)
     model, cfg = load_model(a.checkpoint)
     if cfg.fusion_layers and not a.vlm:
       raise UsageError(f"--vlm is required: the model fuses VLM keys and values at layers "
