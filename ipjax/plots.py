@@ -58,7 +58,7 @@ def topdown(ax, cameras: Sequence[tuple[np.ndarray, float | None, str, str | Non
   ax.grid(alpha=0.3)
   handles, labels = ax.get_legend_handles_labels()
   if labels:
-    ax.legend(fontsize=7, loc="best")
+    ax.legend(fontsize=7, loc="best", framealpha=0.5)
 
 
 def room_outline(ax, size: Sequence[float], boxes: Sequence[tuple[np.ndarray, np.ndarray]] = (),
