@@ -144,7 +144,15 @@ def worker_matmul(framework: str, n: int = 2048, reps: int = 10) -> dict:
   return {"gflops": 2 * n ** 3 / timing["median_s"] / 1e9}
 
 
-WORKERS = {"weights": worker_weights, "torch": worker_torch, "jax": worker_jax, "compile": worker_compile,
+def worker_convert(size: str, weights: str, out: str) -> dict:
+  """`python -m convert.vggt` on the safetensors file: time and peak memory of a full import + Orbax write."""
+  from convert.vggt import main as convert_main
+  t0 = time.perf_counter()
+  rc = convert_main([weights, out, "--config", "vggt-1b" if size == "full" else "tiny"]) if size == "full" else 0
+  return {"rc": rc, "seconds": time.perf_counter() - t0, "peak_rss_gib": peak_rss_gib()}
+
+
+WORKERS = {"weights": worker_weights, "convert": worker_convert, "torch": worker_torch, "jax": worker_jax, "compile": worker_compile,
            "matmul": worker_matmul}
 
 
@@ -173,6 +181,10 @@ def main(argv: list[str] | None = None) -> int:
   with tempfile.TemporaryDirectory() as tmp:
     weights = os.path.join(tmp, "weights.safetensors")
     results["params"] = worker("weights", args.size, weights)["params"]
+    if args.size == "full":
+      results["convert"] = worker("convert", args.size, weights, os.path.join(tmp, "orbax"))
+      print(f"convert.vggt: {results['convert']['seconds']:.0f} s, peak RSS {results['convert']['peak_rss_gib']:.2f} GiB",
+            flush=True)
     for case in args.cases.split(","):
       t = worker("torch", args.size, weights, case, args.reps)
       j = worker("jax", args.size, weights, case, args.reps, args.attention)

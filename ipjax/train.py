@@ -175,8 +175,12 @@ class Run:
   tx: optax.GradientTransformation
 
 
-def build(config, workdir: str, devices=None) -> Run:
-  """Mesh (over `devices`, default all), model, optimizer and steps; parameters created in their shardings."""
+def build(config, workdir: str, devices=None, abstract_only: bool = False) -> Run:
+  """Mesh (over `devices`, default all), model, optimizer and steps; parameters created in their shardings.
+
+  `abstract_only`: the state is ShapeDtypeStructs with shardings (nothing allocated), for compiling the
+  steps and reading XLA's memory analysis of a model too large for this machine.
+  """
   mesh = sharding.make_mesh(devices=devices, **dict(config.mesh))
   model_cfg = model_config(config, kv_manifest(config))
   dtype = jnp.dtype(config.model.dtype)
@@ -196,8 +200,11 @@ def build(config, workdir: str, devices=None) -> Run:
     return params_of(factory(nnx.Rngs(key)))
   init_params = jax.jit(init_params.__wrapped__, out_shardings=param_sh)
   with jax.set_mesh(mesh):
-    params = init_params(jax.random.key(config.seed, impl="unsafe_rbg"))
-  if config.init.vggt_checkpoint:
+    if abstract_only:
+      params = {k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=param_sh[k]) for k, v in shapes.items()}
+    else:
+      params = init_params(jax.random.key(config.seed, impl="unsafe_rbg"))
+  if config.init.vggt_checkpoint and not abstract_only:
     params = init_from_vggt_checkpoint(module, params, config.init.vggt_checkpoint)
   trainable, frozen = split_by_label(params, rules)
   if not trainable:
@@ -205,15 +212,21 @@ def build(config, workdir: str, devices=None) -> Run:
 
   total_steps = config.schedule.steps
   tx, schedule = make_train_optimizer(config.optim, total_steps)
+  init_opt = jax.jit(tx.init, in_shardings=({k: param_sh[k] for k in trainable},))
   with jax.set_mesh(mesh):
-    opt_state = jax.jit(tx.init, in_shardings=({k: param_sh[k] for k in trainable},))(trainable)
+    opt_state = jax.eval_shape(init_opt, trainable) if abstract_only else init_opt(trainable)
   replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
   state = {"params": trainable, "opt": opt_state, "step": jnp.zeros((), jnp.int32),
            "rng": jax.random.key_data(jax.random.key(config.seed))}
   # Moments follow their parameters' shardings; scalars (counts, step, RNG) are replicated on the mesh.
   on_mesh = lambda x: (x.sharding if isinstance(getattr(x, "sharding", None), jax.sharding.NamedSharding)
                        and x.sharding.mesh == mesh else replicated)
-  state = jax.device_put(state, jax.tree.map(on_mesh, state))
+  if abstract_only:
+    like_params = {v.shape: param_sh[k] for k, v in trainable.items()}  # moments: their parameter's sharding
+    shard_of = lambda x: on_mesh(x) if not hasattr(x, "shape") or x.shape not in like_params else like_params[x.shape]
+    state = jax.tree.map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x), sharding=shard_of(x)), state)
+  else:
+    state = jax.device_put(state, jax.tree.map(on_mesh, state))
   state_sh = jax.tree.map(lambda x: x.sharding, state)
   batch_sh = sharding.batch_sharding(mesh)
   loss_cfg = losses.LossConfig(**dict(config.loss))
