@@ -149,8 +149,9 @@ def worker_jax(weights: str, case: str, reps: int, mode: str, attention: str) ->
   patch = cfg.geometry.patch_size
   graphdef, params, rest = nnx.split(model, nnx.Param, ...)
 
-  def forward(params, images, mask, kv):
-    return nnx.merge(graphdef, params, rest)(images, mask, kv)["target_pose_enc"]
+  def forward(params, images, mask, kv):  # every head's output, as the torch reference computes them all
+    out = nnx.merge(graphdef, params, rest)(images, mask, kv)
+    return {k: v for k, v in out.items() if k not in ("layers", "frame_mask")}
 
   def loss(params, images, mask, kv, batch):
     total, _ = L.total_loss(nnx.merge(graphdef, params, rest)(images, mask, kv), batch, L.LossConfig(), patch)
@@ -171,7 +172,7 @@ def worker_jax(weights: str, case: str, reps: int, mode: str, attention: str) ->
   result = {**timing, "compile_s": compile_s, "xla_flops_upper_bound": xla_flops(fn, *args),
             "peak_rss_gib": peak_rss_gib()}
   if mode == "fwd":
-    result["pose"] = np.asarray(out["value"]).tolist()
+    result["pose"] = np.asarray(out["value"]["target_pose_enc"]).tolist()
   else:
     value, grads = out["value"]
     fusion = [np.asarray(v).ravel() for v in jax.tree.leaves(grads["fusion"])]

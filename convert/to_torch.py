@@ -39,7 +39,12 @@ def export(ckpt: str, out: str, bf16: bool = False, config: str | None = None) -
     raise FileExistsError(f"output exists, not overwriting: {out}")
   cfg = resolve_config(config) if config else read_checkpoint_config(ckpt)
   maps, abstract = key_maps(cfg)
-  params = load_params(ckpt)
+  if not os.path.isfile(os.path.join(ckpt, "_CHECKPOINT_METADATA")):  # what every Orbax save writes
+    raise ValueError(f"{ckpt} is not an Orbax parameter checkpoint (no _CHECKPOINT_METADATA)")
+  try:
+    params = load_params(ckpt)
+  except Exception as e:  # orbax raises many types for unreadable checkpoints; report them on one line
+    raise ValueError(f"cannot read the parameter checkpoint {ckpt}: {type(e).__name__}: {e}") from e
   report = check_params(params, abstract)
   report["ipjax_leaves"], report["tensors"] = report["tensors"], len(maps)
   dtype = ml_dtypes.bfloat16 if bf16 else np.float32

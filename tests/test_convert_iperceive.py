@@ -246,6 +246,9 @@ def test_to_torch_is_strict_with_one_line_errors(tmp_path, tiny_sd, capsys):
   assert rc == 1 and "1 missing parameter" in err and "mask_head.proj.bias" in err
   rc, _, err = run_cli(to_torch, [tmp_path / "nowhere", tmp_path / "d.safetensors"], capsys)
   assert rc == 1 and "no parameter checkpoint" in err
+  (tmp_path / "empty").mkdir()
+  rc, _, err = run_cli(to_torch, [tmp_path / "empty", tmp_path / "d.safetensors", "--config", "tiny"], capsys)
+  assert rc == 1 and "not an Orbax parameter checkpoint" in err and err.count("\n") == 1
   rc, _, err = run_cli(to_torch, [tmp_path / "noconfig", tmp_path / "a.safetensors", "--config", "tiny"], capsys)
   assert rc == 1 and "not overwriting" in err
 
