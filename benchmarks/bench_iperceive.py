@@ -2,17 +2,18 @@
 training loss), same weights, inputs, CPU and run; and the size of the real model per sample.
 
     python -m benchmarks.bench_iperceive                          # bench config timings + full-size FLOPs
-    python -m benchmarks.bench_iperceive --cases 2x154x210 --reps 3 --frames ''   # timings only
+    python -m benchmarks.bench_iperceive --cases 2x154x210 --reps 5 --frames ''   # timings only
     python -m benchmarks.bench_iperceive --cases '' --frames 1,2,3,4,5              # FLOPs only
 
 Timings use the bench config (benchmarks/bench_vggt.py's SMALL geometric model with fusion at 4 of its
 6 layers and the real VLM KV shape, 8 heads x 128); each implementation runs in its own process, and
-the ratios jax/torch within one run are the numbers to read. The full-size part is the paper's model
+the ratios jax/torch within one run are the numbers to read (of the medians, and of the fastest runs,
+which a shared machine disturbs least). The full-size part is the paper's model
 (VGGT-1B geometry, fusion at 0/5/12/18) at 392x518 with 1-5 observed frames plus the target frame:
 tokens, and FLOPs from XLA's cost analysis on abstract parameters (nothing is allocated or run), for
 inference (camera head only) and for the training forward (every head). It is set against the paper's
 runtime table (RTX 4090, which also runs Qwen3-VL-4B: its FLOPs are estimated as 2 x params x tokens).
-Writes benchmarks/results/iperceive.json.
+Writes benchmarks/results/iperceive.json (`--json NAME` for another name).
 """
 
 from __future__ import annotations
@@ -74,7 +75,8 @@ def targets(case: tuple[int, int, int], seed: int = 1) -> dict[str, np.ndarray]:
   pose = rng.normal(size=(1, t, 9)).astype(np.float32)
   pose[..., 7:] = np.abs(pose[..., 7:]) + 0.5
   return {"pose_enc": pose, "pose_mask": np.ones((1, t), bool),
-          "depth": rng.uniform(0.5, 3.0, (1, t, h, w)).astype(np.float32), "depth_mask": rng.random((1, t, h, w)) < 0.9,
+          "depth": rng.uniform(0.5, 3.0, (1, t, h, w)).astype(np.float32),
+          "depth_mask": rng.random((1, t, h, w)) < 0.9,
           "world_points": rng.normal(size=(1, t, h, w, 3)).astype(np.float32),
           "target_mask": rng.random((1, t, h, w)) < 0.2, "target_visible": np.ones((1, t), bool),
           "target_point": rng.random((1, t, 2)).astype(np.float32), "has_target_mask": np.ones((1,), bool)}
@@ -92,11 +94,11 @@ def worker_weights(path: str) -> dict:
   return {"params": int(sum(v.numel() for v in sd.values()))}
 
 
-def worker_torch(weights: str, case: str, reps: int, mode: str) -> dict:
+def worker_torch(weights: str, case: str, reps: int, mode: str, threads: int) -> dict:
   import torch
   from convert import torch_losses as TL
   from convert.torch_iperceive import IPerceiveReference
-  torch.set_num_threads(os.cpu_count())
+  torch.set_num_threads(threads)
   cfg = bench_config()
   model = IPerceiveReference.from_file(weights, cfg)
   c = parse_case(case)
@@ -207,19 +209,22 @@ def worker_flops(frames: int, heads: str) -> dict:
   sds = jax.ShapeDtypeStruct
   model = abstract(lambda r: IPerceive(cfg, rngs=r))
   t0 = time.perf_counter()
-  base = xla_flops(lambda m, x, f: m(x, f), model, sds((1, frames, hh, ww, 3), jnp.float32), sds((1, frames), bool))
-  layer = abstract(lambda r: CrossFusion(g.embed_dim, cfg.vlm_kv_heads, cfg.vlm_head_dim, cfg.query_heads, rngs=r))
+  base = xla_flops(lambda m, x, f: m(x, f), model, sds((1, frames, hh, ww, 3), jnp.float32),
+                   sds((1, frames), bool))
+  layer = abstract(lambda r: CrossFusion(g.embed_dim, cfg.vlm_kv_heads, cfg.vlm_head_dim, cfg.query_heads,
+                                         rngs=r))
   kvh, hd, dim = cfg.vlm_kv_heads, cfg.vlm_head_dim, g.embed_dim
 
   def fuse(layer, obs, k, v, valid, k_pos, tgt, tk, tv, tvalid, t_pos):
     q_pos = jnp.asarray(semantic_positions(h, w, cfg.semantic_pool), jnp.float32)
     return layer(obs, k, v, valid, q_pos, k_pos), layer(tgt, tk, tv, tvalid, None, t_pos)
 
-  fusion = xla_flops(fuse, layer, sds((frames, ns, dim), jnp.float32), sds((frames, t_img, kvh, hd), jnp.float32),
-                     sds((frames, t_img, kvh, hd), jnp.float32), sds((frames, t_img), bool),
-                     sds((frames, t_img, 2), jnp.float32), sds((1, ns, dim), jnp.float32),
-                     sds((1, FULL_TEXT_TOKENS, kvh, hd), jnp.float32), sds((1, FULL_TEXT_TOKENS, kvh, hd), jnp.float32),
-                     sds((1, FULL_TEXT_TOKENS), bool), sds((1, FULL_TEXT_TOKENS), jnp.float32))
+  f32 = jnp.float32
+  image_kv = sds((frames, t_img, kvh, hd), f32)
+  text_kv = sds((1, FULL_TEXT_TOKENS, kvh, hd), f32)
+  fusion = xla_flops(fuse, layer, sds((frames, ns, dim), f32), image_kv, image_kv, sds((frames, t_img), bool),
+                     sds((frames, t_img, 2), f32), sds((1, ns, dim), f32), text_kv, text_kv,
+                     sds((1, FULL_TEXT_TOKENS), bool), sds((1, FULL_TEXT_TOKENS), f32))
   vlm = 2 * VLM_TEXT_PARAMS * (frames * t_img + FULL_TEXT_TOKENS) + 2 * VLM_VISION_PARAMS * frames * t_img * 4
   return {"frames": frames, "heads": heads, "tokens_per_frame": per_frame, "tokens": (frames + 1) * per_frame,
           "vlm_image_tokens": frames * t_img, "flops_without_fusion": base, "fusion_flops_per_layer": fusion,
@@ -240,10 +245,16 @@ def rel(a, b) -> float:
 
 def main(argv: list[str] | None = None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  parser.add_argument("--cases", default="2x154x210", help="bench-config cases, comma list of SxHxW ('' = skip)")
-  parser.add_argument("--reps", type=int, default=3)
+  parser.add_argument("--cases", default="2x154x210",
+                      help="bench-config cases, comma list of SxHxW ('' = skip)")
+  parser.add_argument("--reps", type=int, default=5)
   parser.add_argument("--attention", default="auto", help="ipjax attention implementation")
-  parser.add_argument("--frames", default="1,2,3,4,5", help="observed frame counts for the full-size count ('' = skip)")
+  parser.add_argument("--threads", type=int, default=os.cpu_count(),
+                      help="CPU threads of each side (1 = single-threaded XLA and torch, steadiest on a "
+                      "shared machine)")
+  parser.add_argument("--frames", default="1,2,3,4,5",
+                      help="observed frame counts for the full-size count ('' = skip)")
+  parser.add_argument("--json", default="iperceive.json", help="results file name in benchmarks/results/")
   parser.add_argument("--worker", help=argparse.SUPPRESS)
   parser.add_argument("--worker-args", default="[]", help=argparse.SUPPRESS)
   args = parser.parse_args(argv)
@@ -253,9 +264,14 @@ def main(argv: list[str] | None = None) -> int:
 
   def worker(name, *wargs):
     env = {"JAX_PLATFORMS": "cpu", "JAX_DEFAULT_MATMUL_PRECISION": "highest"}
-    return run_worker("benchmarks.bench_iperceive", ["--worker", name, "--worker-args", json.dumps(wargs)], env)
+    if args.threads == 1:  # XLA's CPU backend has no thread-count knob but this one
+      env["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false "
+                          "intra_op_parallelism_threads=1").strip()
+    argv_ = ["--worker", name, "--worker-args", json.dumps(wargs)]
+    return run_worker("benchmarks.bench_iperceive", argv_, env)
 
-  results: dict = {"machine": machine(), "bench_config": {**SMALL, "fusion_layers": BENCH_FUSION_LAYERS},
+  results: dict = {"machine": machine(), "threads": args.threads,
+                   "bench_config": {**SMALL, "fusion_layers": BENCH_FUSION_LAYERS},
                    "cases": {}, "full_size": []}
   rows = []
   if args.cases:
@@ -266,13 +282,16 @@ def main(argv: list[str] | None = None) -> int:
       for case in args.cases.split(","):
         entry = {}
         for mode in ("fwd", "fwd+bwd"):
-          t = worker("torch", weights, case, args.reps, mode)
+          t = worker("torch", weights, case, args.reps, mode, args.threads)
           j = worker("jax", weights, case, args.reps, mode, args.attention)
           check = (rel(j["pose"], t["pose"]) if mode == "fwd"
                    else max(rel(j["loss"], t["loss"]), rel(j["fusion_grad_norm"], t["fusion_grad_norm"])))
           entry[mode] = {"torch": t, "jax": j, "rel_diff": check}
-          rows.append({"case": case, "mode": mode, "torch_s": f"{t['median_s']:.3f}", "jax_s": f"{j['median_s']:.3f}",
-                       "jax/torch": f"{j['median_s'] / t['median_s']:.2f}", "compile_s": f"{j['compile_s']:.1f}",
+          rows.append({"case": case, "mode": mode, "torch_s": f"{t['median_s']:.3f}",
+                       "jax_s": f"{j['median_s']:.3f}",
+                       "jax/torch": f"{j['median_s'] / t['median_s']:.2f}",
+                       "jax/torch_min": f"{j['min_s'] / t['min_s']:.2f}",
+                       "compile_s": f"{j['compile_s']:.1f}",
                        "rss_torch": f"{t['peak_rss_gib']:.2f}", "rss_jax": f"{j['peak_rss_gib']:.2f}",
                        "rel_diff": f"{check:.1e}"})
           print(table(rows[-1:], list(rows[-1])), flush=True)
@@ -281,7 +300,8 @@ def main(argv: list[str] | None = None) -> int:
   if args.frames:
     for n in (int(v) for v in args.frames.split(",")):
       inf, train = worker("flops", n, "camera"), worker("flops", n, "all")
-      results["full_size"].append({"inference": inf, "training_forward": train, "paper_runtime_s": PAPER_RUNTIME_S.get(n),
+      results["full_size"].append({"inference": inf, "training_forward": train,
+                                   "paper_runtime_s": PAPER_RUNTIME_S.get(n),
                                    "paper_vram_gb": PAPER_VRAM_GB.get(n)})
       paper = PAPER_RUNTIME_S.get(n)
       total = inf["flops"] + inf["vlm_flops_estimate"]
@@ -299,14 +319,15 @@ def main(argv: list[str] | None = None) -> int:
       if e["paper_runtime_s"] and base["paper_runtime_s"]:
         r["paper_x"] = f"{e['paper_runtime_s'] / base['paper_runtime_s']:.2f}"
   if rows:
-    print(f"\nbench config ({results['params']:,} params), matmul peak f32 GFLOP/s: "
+    print(f"\nbench config ({results['params']:,} params, {args.threads} thread(s)), "
+          "matmul peak f32 GFLOP/s: "
           f"torch {results['matmul_gflops']['torch']:.0f}, jax {results['matmul_gflops']['jax']:.0f}")
     print(table(rows, list(rows[0])))
   if full_rows:
     print(f"\nfull size at {FULL_HW[0]}x{FULL_HW[1]}, per sample (observed frames + target); "
           f"FLOPs from XLA cost analysis, VLM by 2 x params x tokens; paper: RTX 4090, VLM included")
     print(table(full_rows, list(full_rows[0])))
-  print("wrote", write_json("iperceive.json", results))
+  print("wrote", write_json(args.json, results))
   return 0
 
 

@@ -65,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
   except (ConversionError, SafetensorError, OSError, ValueError, KeyError) as e:
     print(f"{PROG}: error: {' '.join(str(e).split())}", file=sys.stderr)  # one line
     return 1
-  print(f"converted {report['used']} tensors ({report['params']:,} params) -> {args.ckpt} in {time.time() - t0:.1f} s")
+  print(f"converted {report['used']} tensors ({report['params']:,} params) -> {args.ckpt} "
+        f"in {time.time() - t0:.1f} s")
   return 0
 
 

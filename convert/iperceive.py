@@ -81,7 +81,8 @@ def read_safetensors_config(path: str) -> IPerceiveConfig:
   with safe_open(path, framework="numpy") as f:
     meta = f.metadata() or {}
   if METADATA_KEY not in meta:
-    raise ValueError(f"{path} has no '{METADATA_KEY}' metadata entry; pass --config (a preset or a JSON file)")
+    raise ValueError(f"{path} has no '{METADATA_KEY}' metadata entry; "
+                     "pass --config (a preset or a JSON file)")
   return from_dict(IPerceiveConfig, json.loads(meta[METADATA_KEY]))
 
 
@@ -97,8 +98,9 @@ def check_params(params: Mapping[tuple[str, ...], object], abstract_state: nnx.S
   misshaped = sorted(f"{dot(p)}: checkpoint {tuple(params[p].shape)} vs model {expected[p]}"
                      for p in set(params) & set(expected) if tuple(params[p].shape) != expected[p])
   if missing or unexpected or misshaped:
-    lines = [f"{len(items)} {name} parameter(s):\n  " + "\n  ".join(items[:50]) + ("\n  ..." if len(items) > 50 else "")
-             for name, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)) if items]
+    groups = (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped))
+    lines = [f"{len(items)} {name} parameter(s):\n  " + "\n  ".join(items[:50])
+             + ("\n  ..." if len(items) > 50 else "") for name, items in groups if items]
     raise ConversionError("checkpoint does not match the model config:\n" + "\n".join(lines))
   return {"tensors": len(expected), "params": int(sum(np.prod(s, dtype=np.int64) for s in expected.values()))}
 
@@ -139,7 +141,8 @@ def write_safetensors(path: str, maps: list[KeyMap], params: Mapping[tuple[str, 
   return 8 + len(blob) + offset
 
 
-def save_checkpoint(directory: str, params: Mapping[tuple[str, ...], np.ndarray], cfg: IPerceiveConfig) -> None:
+def save_checkpoint(directory: str, params: Mapping[tuple[str, ...], np.ndarray],
+                    cfg: IPerceiveConfig) -> None:
   """An ipjax parameter checkpoint (ipjax/checkpoint.py) with the model config beside the arrays."""
   from ipjax.checkpoint import save_params
   save_params(directory, params)

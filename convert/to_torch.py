@@ -48,7 +48,8 @@ def export(ckpt: str, out: str, bf16: bool = False, config: str | None = None) -
   report = check_params(params, abstract)
   report["ipjax_leaves"], report["tensors"] = report["tensors"], len(maps)
   dtype = ml_dtypes.bfloat16 if bf16 else np.float32
-  report["bytes"] = write_safetensors(out, maps, params, dtype, {METADATA_KEY: config_json(cfg), "format": "pt"})
+  metadata = {METADATA_KEY: config_json(cfg), "format": "pt"}
+  report["bytes"] = write_safetensors(out, maps, params, dtype, metadata)
   report["dtype"] = np.dtype(dtype).name
   return report
 
@@ -58,7 +59,8 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument("ckpt", help="ipjax parameter checkpoint directory")
   parser.add_argument("out", help="output .safetensors file")
   parser.add_argument("--bf16", action="store_true", help="write bfloat16 weights (inference checkpoints)")
-  parser.add_argument("--config", help="model config if CKPT has no model_config.json: paper, tiny or a JSON file")
+  parser.add_argument("--config", help="model config if CKPT has no model_config.json: paper, tiny or a "
+                      "JSON file")
   args = parser.parse_args(argv)
   from safetensors import SafetensorError
 

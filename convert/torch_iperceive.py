@@ -39,7 +39,6 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from convert.torch_vggt import (
@@ -114,12 +113,14 @@ def rope_1d_tables(pos: torch.Tensor, head_dim: int, base: float) -> tuple[torch
 
 
 def apply_rope_1d(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-  """x [..., T, D] rotated by tables broadcasting to it: x cos + rotate_half(x) sin, rotate_half([a, b]) = [-b, a]."""
+  """x [..., T, D] rotated by tables broadcasting to it: x cos + rotate_half(x) sin, with
+  rotate_half([a, b]) = [-b, a]."""
   a, b = x.chunk(2, dim=-1)
   return x * cos + torch.cat([-b, a], dim=-1) * sin
 
 
-def masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_valid: torch.Tensor) -> torch.Tensor:
+def masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+                     key_valid: torch.Tensor) -> torch.Tensor:
   """softmax(q k^T / sqrt(D)) v over [N, heads, T, D] with key_valid [N, T_k] (True = attend).
 
   Written out (not SDPA) so that a row whose keys are all padding stays finite (uniform weights); the
@@ -197,7 +198,8 @@ class LinearFusion(nn.Module):
 
 
 def soft_argmax(logits: torch.Tensor, patch: int) -> torch.Tensor:
-  """logits [..., h, w] -> expected (x, y) pixel position of the patch centres under softmax(logits), [..., 2]."""
+  """logits [..., h, w] -> [..., 2], the expected (x, y) pixel position of the patch centres under
+  softmax(logits)."""
   h, w = logits.shape[-2:]
   probs = logits.flatten(-2).softmax(dim=-1).unflatten(-1, (h, w))
   xs = (torch.arange(w, dtype=torch.float32) + 0.5) * patch
@@ -286,8 +288,8 @@ class IPerceiveReference(VGGTReference):
                           agg.patch_tokens(images)], dim=2)
     pos_embed = interpolate_pos_embed(self.target_pos_embed, g.patch_grid, h, w, square_image=H == W)
     target = torch.cat([self.target_camera_token[:, 0], self.target_register_token[:, 0],
-                        self.semantic_token[:, 1].expand(1, ns, C), self.target_patch_token + pos_embed[:, 1:]],
-                       dim=1)  # [1, P, C]
+                        self.semantic_token[:, 1].expand(1, ns, C),
+                        self.target_patch_token + pos_embed[:, 1:]], dim=1)  # [1, P, C]
     return torch.cat([observed, target[:, None].expand(B, 1, -1, -1)], dim=1)
 
   def _positions(self, h: int, w: int) -> torch.Tensor:
@@ -322,10 +324,12 @@ class IPerceiveReference(VGGTReference):
         return x
       j = slot[i]
       fuse = self.fusion[j]
-      obs = fuse(x[:, :S, s0:s1].reshape(B * S, ns, -1),
-                 kv["image_k"][:, j].reshape(B * S, T_img, kvh, hd), kv["image_v"][:, j].reshape(B * S, T_img, kvh, hd),
-                 img_valid, q_pos, img_pos).reshape(B, S, ns, -1)
-      tgt = fuse(x[:, S, s0:s1], kv["text_k"][:, j], kv["text_v"][:, j], kv["text_valid"].bool(), None, txt_pos)
+      image_k = kv["image_k"][:, j].reshape(B * S, T_img, kvh, hd)
+      image_v = kv["image_v"][:, j].reshape(B * S, T_img, kvh, hd)
+      obs = fuse(x[:, :S, s0:s1].reshape(B * S, ns, -1), image_k, image_v, img_valid, q_pos, img_pos)
+      tgt = fuse(x[:, S, s0:s1], kv["text_k"][:, j], kv["text_v"][:, j], kv["text_valid"].bool(), None,
+                 txt_pos)
+      obs = obs.reshape(B, S, ns, -1)
       semantic = torch.cat([obs, tgt[:, None]], dim=1)
       return torch.cat([x[:, :, :s0], semantic, x[:, :, s1:]], dim=2)
 
@@ -339,7 +343,9 @@ class IPerceiveReference(VGGTReference):
     images = self._check_images(images)
     B, S, _, H, W = images.shape
     h, w = H // g.patch_size, W // g.patch_size
-    frame_mask = torch.ones(B, S, dtype=torch.bool) if frame_mask is None else torch.as_tensor(frame_mask).bool()
+    if frame_mask is None:
+      frame_mask = torch.ones(B, S, dtype=torch.bool)
+    frame_mask = torch.as_tensor(frame_mask).bool()
     if frame_mask.shape != (B, S):
       raise ValueError(f"frame_mask must be [B, S] = [{B}, {S}], got shape {tuple(frame_mask.shape)}")
     full_mask = torch.cat([frame_mask, torch.ones(B, 1, dtype=torch.bool)], dim=1)  # [B, S+1]
@@ -396,8 +402,10 @@ def config_from_safetensors(path: str | Path) -> IPerceiveConfig:
   return from_dict(IPerceiveConfig, json.loads(meta[CONFIG_METADATA_KEY]))
 
 
-def load_strict_iperceive(model: IPerceiveReference, sd: Mapping[str, torch.Tensor], assign: bool = False) -> None:
-  """load_state_dict(strict=True); on a mismatch a ValueError lists missing, unexpected and mis-shaped keys."""
+def load_strict_iperceive(model: IPerceiveReference, sd: Mapping[str, torch.Tensor],
+                          assign: bool = False) -> None:
+  """load_state_dict(strict=True); on a mismatch a ValueError lists missing, unexpected and mis-shaped
+  keys."""
   expected = model.state_dict()
   missing = sorted(set(expected) - set(sd))
   unexpected = sorted(set(sd) - set(expected))

@@ -59,10 +59,10 @@ def camera_loss(pose_enc_list: list[torch.Tensor], gt_pose_enc: torch.Tensor, po
   return out
 
 
-# ----------------------------------------------------------------------------------------------- depth, points
+# ------------------------------------------------------------------------------------------ depth, points
 
-def quantile_filtered_mean(values: torch.Tensor, mask: torch.Tensor, quantile: float, min_elements: int = 1000,
-                           hard_max: float = 100.0) -> torch.Tensor:
+def quantile_filtered_mean(values: torch.Tensor, mask: torch.Tensor, quantile: float,
+                           min_elements: int = 1000, hard_max: float = 100.0) -> torch.Tensor:
   """VGGT's filter: values clamped at hard_max; with more than min_elements valid values, the mean of
   those strictly below the nearest-rank `quantile` value (if more than min_elements remain), else the
   plain mean over mask."""
@@ -104,8 +104,8 @@ def regression_loss(pred: torch.Tensor, conf: torch.Tensor, gt: torch.Tensor, ma
   else:
     err = (gt - pred)[..., 0].abs()
   conf = conf.float()
-  out = {f"{name}_conf": quantile_filtered_mean(cfg.conf_gamma * err * conf - cfg.conf_alpha * conf.log(), mask,
-                                                cfg.quantile),
+  conf_term = cfg.conf_gamma * err * conf - cfg.conf_alpha * conf.log()
+  out = {f"{name}_conf": quantile_filtered_mean(conf_term, mask, cfg.quantile),
          f"{name}_reg": quantile_filtered_mean(err, mask, cfg.quantile)}
   residual = torch.where(mask[..., None].bool(), pred - gt, torch.zeros(()))  # a masked nan/inf stays out
   out[f"{name}_grad"] = gradient_loss(residual.flatten(0, 1), mask.flatten(0, 1), cfg.grad_scales)
@@ -139,10 +139,12 @@ def grounding_loss(grounding: dict, target_point: torch.Tensor, target_visible: 
   want = gaussian_heatmap(target_point, h, w, patch, cfg.heatmap_sigma)
   log_probs = logits.flatten(-2).log_softmax(-1).unflatten(-1, (h, w))
   ce = -(want * log_probs).sum((-2, -1))
-  bce = F.binary_cross_entropy_with_logits(grounding["visibility"].float(), target_visible.float(), reduction="none")
+  bce = F.binary_cross_entropy_with_logits(grounding["visibility"].float(), target_visible.float(),
+                                           reduction="none")
   scale = torch.tensor([image_hw[1], image_hw[0]], dtype=torch.float32)  # (x, y) pixels -> [0, 1]
   l1 = (grounding["point"].float() / scale - target_point).abs().sum(-1)
-  return {"heatmap": masked_mean(ce, visible), "visibility": masked_mean(bce, valid), "coord": masked_mean(l1, visible)}
+  return {"heatmap": masked_mean(ce, visible), "visibility": masked_mean(bce, valid),
+          "coord": masked_mean(l1, visible)}
 
 
 def mask_loss(logits: torch.Tensor, target: torch.Tensor, frame_mask: torch.Tensor, has_target: torch.Tensor,
@@ -174,14 +176,15 @@ def total_loss(outputs: dict, batch: dict, cfg: LossConfig, patch: int) -> tuple
     metrics.update(regression_loss(outputs["depth"], outputs["depth_conf"], batch["depth"][..., None],
                                    batch["depth_mask"], cfg, "depth"))
   if cfg.point and "world_points" in outputs:
-    metrics.update(regression_loss(outputs["world_points"], outputs["world_points_conf"], batch["world_points"],
-                                   batch["depth_mask"], cfg, "point"))
+    metrics.update(regression_loss(outputs["world_points"], outputs["world_points_conf"],
+                                   batch["world_points"], batch["depth_mask"], cfg, "point"))
   has_target = batch["has_target_mask"].bool()
   if (cfg.heatmap or cfg.visibility or cfg.coord) and "grounding" in outputs:
-    metrics.update(grounding_loss(outputs["grounding"], batch["target_point"], batch["target_visible"], frame_mask,
-                                  has_target, tuple(batch["depth"].shape[-2:]), patch, cfg))
+    metrics.update(grounding_loss(outputs["grounding"], batch["target_point"], batch["target_visible"],
+                                  frame_mask, has_target, tuple(batch["depth"].shape[-2:]), patch, cfg))
   if cfg.mask and "mask_logits" in outputs:
     metrics.update(mask_loss(outputs["mask_logits"], batch["target_mask"], frame_mask, has_target, cfg))
-  total = sum(getattr(cfg, name) * metrics[name] for name in WEIGHTED_TERMS if getattr(cfg, name) and name in metrics)
+  total = sum(getattr(cfg, name) * metrics[name] for name in WEIGHTED_TERMS
+              if getattr(cfg, name) and name in metrics)
   metrics["total"] = total
   return total, metrics

@@ -248,12 +248,13 @@ class Aggregator(nn.Module):
 
   def special_tokens(self, B: int, S: int) -> torch.Tensor:
     """Camera and register tokens [B, S, 1 + R, C]: slot 0 for frame 0, slot 1 for the others."""
-    special = torch.cat([first_frame_slot(self.camera_token, B, S), first_frame_slot(self.register_token, B, S)],
-                        dim=1)  # [B*S, 1 + R, C]
+    special = torch.cat([first_frame_slot(self.camera_token, B, S),
+                         first_frame_slot(self.register_token, B, S)], dim=1)  # [B*S, 1 + R, C]
     return special.reshape(B, S, *special.shape[1:])
 
   def run_blocks(self, tokens: torch.Tensor, pos: torch.Tensor, frame_mask: torch.Tensor | None = None,
-                 between: Callable[[torch.Tensor, int], torch.Tensor] | None = None) -> dict[int, torch.Tensor]:
+                 between: Callable[[torch.Tensor, int], torch.Tensor] | None = None
+                 ) -> dict[int, torch.Tensor]:
     """The alternating blocks over tokens [B, S, P, C] with per-frame RoPE positions pos [P, 2].
 
     frame_mask [B, S] bool (True = real frame) keeps padded frames' tokens out of global attention (as
@@ -276,7 +277,8 @@ class Aggregator(nn.Module):
       if between is not None:
         tokens = between(tokens, i)
       frame_out = tokens
-      tokens = self.global_blocks[i](tokens.reshape(B, S * P, C), rope_global, global_mask).reshape(B, S, P, C)
+      tokens = self.global_blocks[i](tokens.reshape(B, S * P, C), rope_global, global_mask)
+      tokens = tokens.reshape(B, S, P, C)
       if i in kept:
         out[i] = torch.cat([frame_out, tokens], dim=-1)
     return out

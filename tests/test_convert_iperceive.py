@@ -53,7 +53,8 @@ def model_from_torch(cfg: IPerceiveConfig, seed: int) -> IPerceive:
 
 def write_torch_file(path, sd: dict, cfg: IPerceiveConfig | None = TINY) -> str:
   metadata = None if cfg is None else {METADATA_KEY: config_json(cfg)}
-  save_file(numpy_sd(sd) if isinstance(next(iter(sd.values())), torch.Tensor) else sd, str(path), metadata=metadata)
+  arrays = numpy_sd(sd) if isinstance(next(iter(sd.values())), torch.Tensor) else sd
+  save_file(arrays, str(path), metadata=metadata)
   return str(path)
 
 
@@ -66,9 +67,10 @@ def run_cli(module, argv: list[str], capsys) -> tuple[int, str, str]:
 # ----------------------------------------------------------------------------------------------- configs
 
 
-@pytest.mark.parametrize("cfg", [IPerceiveConfig(), TINY, IPerceiveConfig.tiny(fusion_query_heads=4, semantic_pool=2),
-                                 IPerceiveConfig.tiny(fusion="linear", fusion_layers=(3,), vlm_layers=(35,)),
-                                 IPerceiveConfig.tiny(grounding_head=False, geometry=GeometryConfig.tiny(depth_head=False))])
+@pytest.mark.parametrize("cfg", [
+    IPerceiveConfig(), TINY, IPerceiveConfig.tiny(fusion_query_heads=4, semantic_pool=2),
+    IPerceiveConfig.tiny(fusion="linear", fusion_layers=(3,), vlm_layers=(35,)),
+    IPerceiveConfig.tiny(grounding_head=False, geometry=GeometryConfig.tiny(depth_head=False))])
 def test_config_round_trips_through_json(cfg):
   data = json.loads(json.dumps(to_dict(cfg)))
   back = from_dict(IPerceiveConfig, data)
@@ -91,13 +93,15 @@ def test_config_from_dict_rejects_unknown_fields_and_fills_defaults():
 # ----------------------------------------------------------------------------------------------- key table
 
 
-@pytest.mark.parametrize("cfg", [TINY, IPerceiveConfig.tiny(fusion_query_heads=4), IPerceiveConfig.tiny(fusion="linear"),
+@pytest.mark.parametrize("cfg", [TINY, IPerceiveConfig.tiny(fusion_query_heads=4),
+                                 IPerceiveConfig.tiny(fusion="linear"),
                                  IPerceiveConfig.tiny(mask_head=False, fusion_layers=(), vlm_layers=())])
 def test_key_table_is_the_reference_state_dict(cfg):
   maps, _ = key_maps(cfg)
   with torch.device("meta"):
     ref = IPerceiveReference(cfg)
-  assert {m.torch_key: m.torch_shape for m in maps} == {k: tuple(v.shape) for k, v in ref.state_dict().items()}
+  want = {k: tuple(v.shape) for k, v in ref.state_dict().items()}
+  assert {m.torch_key: m.torch_shape for m in maps} == want
 
 
 def test_full_size_layout_keeps_vggt_keys_and_names_the_new_parts():
@@ -115,7 +119,8 @@ def test_full_size_layout_keeps_vggt_keys_and_names_the_new_parts():
           "target_pos_embed": (1, 1 + 37 * 37, 1024),
           "grounding_head.norm.weight": (4096,), "grounding_head.heatmap.weight": (1, 4096),
           "grounding_head.vis_norm.bias": (2048,), "grounding_head.visibility.weight": (1, 2048),
-          "mask_head.norm.weight": (4096,), "mask_head.proj.weight": (196, 4096), "mask_head.proj.bias": (196,)}
+          "mask_head.norm.weight": (4096,), "mask_head.proj.weight": (196, 4096),
+          "mask_head.proj.bias": (196,)}
   for j in range(4):
     want.update({f"fusion.{j}.norm.weight": (1024,), f"fusion.{j}.norm.bias": (1024,),
                  f"fusion.{j}.q_proj.weight": (1024, 1024), f"fusion.{j}.q_proj.bias": (1024,),
@@ -196,7 +201,7 @@ def test_ipjax_to_torch_to_ipjax_is_bit_identical(tmp_path, flax_model, capsys):
   for k, v in params.items():
     assert back[k].dtype == v.dtype and np.array_equal(back[k], v), k
   assert not np.any(params[("fusion", "gamma", "gamma")])  # the fresh model's gates are zero ...
-  assert np.all(load_file(str(tmp_path / "w.safetensors"))["fusion.1.gamma"] == 0)  # ... and named so in torch
+  assert np.all(load_file(str(tmp_path / "w.safetensors"))["fusion.1.gamma"] == 0)  # ... named so in torch
 
 
 def test_from_torch_is_strict_with_one_line_errors(tmp_path, tiny_sd, capsys):
@@ -211,7 +216,8 @@ def test_from_torch_is_strict_with_one_line_errors(tmp_path, tiny_sd, capsys):
     rc, _, err = run_cli(from_torch, [src, tmp_path / f"out_{what}"], capsys)
     assert rc == 1 and err.count("\n") == 1 and f"1 {what} key" in err, err
     assert not os.path.exists(tmp_path / f"out_{what}")
-  assert "fusion.1.q_norm.weight" in run_cli(from_torch, [tmp_path / "missing.safetensors", tmp_path / "o"], capsys)[2]
+  err = run_cli(from_torch, [tmp_path / "missing.safetensors", tmp_path / "o"], capsys)[2]
+  assert "fusion.1.q_norm.weight" in err
   # Without config metadata (and no --config), or a --config of another shape.
   src = write_torch_file(tmp_path / "nometa.safetensors", sd, cfg=None)
   rc, _, err = run_cli(from_torch, [src, tmp_path / "o2"], capsys)
@@ -222,7 +228,8 @@ def test_from_torch_is_strict_with_one_line_errors(tmp_path, tiny_sd, capsys):
   rc, _, err = run_cli(from_torch, [tmp_path / "nope.safetensors", tmp_path / "o5"], capsys)
   assert rc == 1 and "no checkpoint file" in err
   (tmp_path / "junk.safetensors").write_bytes(b"not a safetensors file")
-  rc, _, err = run_cli(from_torch, [tmp_path / "junk.safetensors", tmp_path / "o6", "--config", "tiny"], capsys)
+  rc, _, err = run_cli(from_torch, [tmp_path / "junk.safetensors", tmp_path / "o6", "--config", "tiny"],
+                       capsys)
   assert rc == 1 and err.count("\n") == 1
   rc, _, err = run_cli(from_torch, [src, tmp_path / "o3", "--config", "tiny"], capsys)  # exists already
   assert rc == 1 and "not overwriting" in err
@@ -231,15 +238,17 @@ def test_from_torch_is_strict_with_one_line_errors(tmp_path, tiny_sd, capsys):
 def test_to_torch_is_strict_with_one_line_errors(tmp_path, tiny_sd, capsys):
   maps, abstract = key_maps(TINY)
   params = torch_to_flax(maps, lambda k: tiny_sd[k].numpy(), abstract)
-  save_params(str(tmp_path / "noconfig"), params)
-  rc, _, err = run_cli(to_torch, [tmp_path / "noconfig", tmp_path / "a.safetensors"], capsys)
+  no_config = tmp_path / "noconfig"
+  save_params(str(no_config), params)
+  rc, _, err = run_cli(to_torch, [no_config, tmp_path / "a.safetensors"], capsys)
   assert rc == 1 and CONFIG_FILE in err and "--config" in err and err.count("\n") == 1
-  rc, _, err = run_cli(to_torch, [tmp_path / "noconfig", tmp_path / "a.safetensors", "--config", "tiny"], capsys)
+  rc, _, err = run_cli(to_torch, [no_config, tmp_path / "a.safetensors", "--config", "tiny"], capsys)
   assert rc == 0, err
-  rc, _, err = run_cli(to_torch, [tmp_path / "noconfig", tmp_path / "b.safetensors", "--config",
-                                  write_json(tmp_path / "gqa.json", IPerceiveConfig.tiny(fusion_query_heads=4))], capsys)
+  gqa = write_json(tmp_path / "gqa.json", IPerceiveConfig.tiny(fusion_query_heads=4))
+  rc, _, err = run_cli(to_torch, [no_config, tmp_path / "b.safetensors", "--config", gqa], capsys)
   assert rc == 1 and "mis-shaped" in err and "fusion.q_proj.kernel" in err and err.count("\n") == 1
-  assert not os.path.exists(tmp_path / "b.safetensors") and not os.path.exists(tmp_path / "b.safetensors.partial")
+  assert not os.path.exists(tmp_path / "b.safetensors")
+  assert not os.path.exists(tmp_path / "b.safetensors.partial")
   partial = {k: v for k, v in params.items() if k != ("mask_head", "proj", "bias")}
   save_checkpoint(str(tmp_path / "partial"), partial, TINY)
   rc, _, err = run_cli(to_torch, [tmp_path / "partial", tmp_path / "c.safetensors"], capsys)
@@ -249,7 +258,7 @@ def test_to_torch_is_strict_with_one_line_errors(tmp_path, tiny_sd, capsys):
   (tmp_path / "empty").mkdir()
   rc, _, err = run_cli(to_torch, [tmp_path / "empty", tmp_path / "d.safetensors", "--config", "tiny"], capsys)
   assert rc == 1 and "not an Orbax parameter checkpoint" in err and err.count("\n") == 1
-  rc, _, err = run_cli(to_torch, [tmp_path / "noconfig", tmp_path / "a.safetensors", "--config", "tiny"], capsys)
+  rc, _, err = run_cli(to_torch, [no_config, tmp_path / "a.safetensors", "--config", "tiny"], capsys)
   assert rc == 1 and "not overwriting" in err
 
 
@@ -258,7 +267,7 @@ def write_json(path, cfg: IPerceiveConfig) -> str:
   return str(path)
 
 
-# ----------------------------------------------------------------------------------------------- init from VGGT
+# ------------------------------------------------------------------------------------------ init from VGGT
 
 
 @pytest.fixture(scope="module")
@@ -282,7 +291,8 @@ def test_init_from_vggt_copies_vggt_and_reports_the_rest(vggt_checkpoint):
   assert report["derived"] == {"target_camera_token": "aggregator.camera_token[:, 1]",
                                "target_register_token": "aggregator.register_token[:, 1]"}
   np.testing.assert_array_equal(after[("target_camera_token",)], vggt[("aggregator", "camera_token")][:, 1:2])
-  np.testing.assert_array_equal(after[("target_register_token",)], vggt[("aggregator", "register_token")][:, 1:2])
+  np.testing.assert_array_equal(after[("target_register_token",)],
+                                vggt[("aggregator", "register_token")][:, 1:2])
   assert report["zeroed"] == ["fusion.gamma.gamma"] and not after[("fusion", "gamma", "gamma")].any()
   new = {k for k in after if dot(k) in report["initialised"]}
   assert {k[0] for k in new} == {"semantic_token", "target_patch_token", "target_pos_embed", "fusion",
@@ -291,7 +301,8 @@ def test_init_from_vggt_copies_vggt_and_reports_the_rest(vggt_checkpoint):
     assert np.array_equal(after[k], before[k]), k  # kept the model's own values
   counts = report["counts"]
   assert sum(c["tensors"] for name, c in counts.items() if name != "unused") == len(after)
-  assert sum(c["params"] for name, c in counts.items() if name != "unused") == sum(v.size for v in after.values())
+  total = sum(v.size for v in after.values())
+  assert sum(c["params"] for name, c in counts.items() if name != "unused") == total
   assert counts["copied"]["params"] == sum(v.size for v in vggt.values())
 
 

@@ -50,7 +50,8 @@ GQA = IPerceiveConfig.tiny(fusion_query_heads=4, semantic_pool=2)
 LINEAR = IPerceiveConfig.tiny(fusion="linear")
 CASES = {
     "one_frame": Case("one_frame", TINY, (84, 112), ((True,),), (((3, 4),),), (5,)),
-    "three_frames_padded": Case("three_frames_padded", TINY, (84, 112), ((True, True, True), (True, True, False)),
+    "three_frames_padded": Case("three_frames_padded", TINY, (84, 112),
+                                ((True, True, True), (True, True, False)),
                                 (((3, 4), (3, 4), (2, 5)), ((3, 4), (2, 5), (0, 0))), (7, 4)),
     "gqa_pool2": Case("gqa_pool2", GQA, (70, 112), ((True, True), (True, False)),
                       (((3, 4), (2, 5)), ((3, 3), (0, 0))), (6, 3)),
@@ -68,7 +69,8 @@ def make_inputs(case: Case, seed: int) -> tuple[np.ndarray, np.ndarray, dict]:
   grids = np.asarray(case.grids, np.int32)  # [B, S, 2]
   normal = lambda *shape: rng.normal(size=shape).astype(np.float32)
   kv = {
-      "image_k": normal(b, n_layers, s, case.t_img, kvh, hd), "image_v": normal(b, n_layers, s, case.t_img, kvh, hd),
+      "image_k": normal(b, n_layers, s, case.t_img, kvh, hd),
+      "image_v": normal(b, n_layers, s, case.t_img, kvh, hd),
       "image_valid": np.arange(case.t_img) < (grids[..., 0] * grids[..., 1])[..., None],
       "image_grid": grids,
       "text_k": normal(b, n_layers, case.t_txt, kvh, hd), "text_v": normal(b, n_layers, case.t_txt, kvh, hd),
@@ -88,9 +90,11 @@ def flat_outputs(out: dict) -> dict[str, np.ndarray]:
   g = out["grounding"]
   flat = {"pose_enc": out["pose_enc"], "depth": out["depth"], "depth_conf": out["depth_conf"],
           "world_points": out["world_points"], "world_points_conf": out["world_points_conf"],
-          "heatmap": g["heatmap"], "visibility": g["visibility"], "point": g["point"], "mask_logits": out["mask_logits"]}
+          "heatmap": g["heatmap"], "visibility": g["visibility"], "point": g["point"],
+          "mask_logits": out["mask_logits"]}
   flat = {k: np.asarray(v) for k, v in flat.items()}
-  # (Not for visibility and point: two numbers per sample, where a logit near 0 makes relative error meaningless.)
+  # (Not for visibility and point: two numbers per sample, where a logit near 0 makes relative error
+  # meaningless.)
   flat.update({f"target_{k}": v[:, -1] for k, v in list(flat.items()) if k not in ("visibility", "point")})
   flat["target_pose_enc_output"] = np.asarray(out["target_pose_enc"])
   flat.update({f"pose_iter{i}": np.asarray(p) for i, p in enumerate(out["pose_enc_list"])})
@@ -191,13 +195,14 @@ def loss_batch(outputs: dict, seed: int, patch: int) -> dict[str, np.ndarray]:
   }
 
 
-TERMS = ("camera", "camera_T", "camera_R", "camera_FL", "depth", "depth_conf", "depth_reg", "depth_grad", "point",
-         "point_conf", "point_reg", "point_grad", "heatmap", "visibility", "coord", "mask", "mask_bce", "mask_dice",
-         "total")
+TERMS = ("camera", "camera_T", "camera_R", "camera_FL", "depth", "depth_conf", "depth_reg", "depth_grad",
+         "point", "point_conf", "point_reg", "point_grad", "heatmap", "visibility", "coord", "mask",
+         "mask_bce", "mask_dice", "total")
 
 
 def loss_outputs(want: dict) -> dict:
-  keys = ("pose_enc_list", "depth", "depth_conf", "world_points", "world_points_conf", "grounding", "mask_logits")
+  keys = ("pose_enc_list", "depth", "depth_conf", "world_points", "world_points_conf", "grounding",
+          "mask_logits")
   return {k: want[k] for k in keys}
 
 
@@ -275,11 +280,12 @@ def test_gradients_match_reference_without_camera_loss():
   grads = jax.jit(jax.grad(loss))(params)
   flat = {tuple(str(p) for p in path): np.asarray(v) for path, v in nnx.to_flat_state(grads)}
   ref.zero_grad(set_to_none=True)
-  total, _ = TL.total_loss(ref(*torch_inputs(images, mask, kv)), {k: torch.from_numpy(v) for k, v in batch.items()},
-                           cfg, patch)
+  t_batch = {k: torch.from_numpy(v) for k, v in batch.items()}
+  total, _ = TL.total_loss(ref(*torch_inputs(images, mask, kv)), t_batch, cfg, patch)
   total.backward()
   key_map, _ = key_maps(case.cfg)
-  check_gradients(flax_to_torch(key_map, flat), torch_grads(ref), min_fraction=0.8)  # camera head: no gradient
+  # (min_fraction: the camera head gets no gradient without the camera term.)
+  check_gradients(flax_to_torch(key_map, flat), torch_grads(ref), min_fraction=0.8)
 
 
 def test_camera_head_gradients_match_vggt():
@@ -307,6 +313,7 @@ def test_camera_head_gradients_match_vggt():
                  cfg)["camera"].backward()
   assert rel_l2(g_tokens, t_tokens.grad.numpy()) <= GRAD_TOL
   head_maps = [m for m in key_maps(case.cfg)[0] if m.torch_key.startswith("camera_head.")]
-  flat = {("camera_head",) + tuple(str(p) for p in path): np.asarray(v) for path, v in nnx.to_flat_state(g_params)}
+  flat = {("camera_head",) + tuple(str(p) for p in path): np.asarray(v)
+          for path, v in nnx.to_flat_state(g_params)}
   got = {k.removeprefix("camera_head."): v for k, v in flax_to_torch(head_maps, flat).items()}
   check_gradients(got, torch_grads(head), min_fraction=0.95)
