@@ -190,7 +190,8 @@ class LinearFusion(nn.Module):
     kv = torch.cat([k, v], dim=-1).flatten(2).float()  # [N, T, kv_heads * 2 * head_dim]
     weight = key_valid.float()[..., None]
     pooled = (kv * weight).sum(1) / weight.sum(1).clamp(min=1.0)
-    return s + (self.proj(pooled) * self.gamma)[:, None, :]
+    has_keys = (weight.sum(1) > 0).float()  # [N, 1]: rows without a valid key get no update
+    return s + (self.proj(pooled) * self.gamma * has_keys)[:, None, :]
 
 
 # ----------------------------------------------------------------------------------------------------------

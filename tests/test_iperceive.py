@@ -89,3 +89,20 @@ def test_ablation_switches_run_on_the_same_code(overrides):
   assert out["mask_logits"].shape == (1, 3, H, W) and out["grounding"]["heatmap"].shape == (1, 3, 6, 8)
   assert np.isfinite(np.asarray(out["pose_enc"])).all()
   assert rel_l2(out["pose_enc"], plain["pose_enc"]) > 1e-4
+
+
+@pytest.mark.parametrize("kind", ["cross", "linear"])
+def test_fusion_leaves_rows_without_valid_keys_unchanged(kind):
+  from flax import nnx
+
+  from ipjax.model.fusion import CrossFusion, LinearFusion
+  layer = {"cross": CrossFusion, "linear": LinearFusion}[kind](32, 2, 16, query_heads=2, rngs=nnx.Rngs(0))
+  layer.gamma.gamma.set_value(jax.numpy.full((32,), 0.5))
+  rng = np.random.default_rng(5)
+  layer.proj.bias.set_value(jax.numpy.asarray(rng.normal(size=32).astype(np.float32)))  # init is 0
+  s = rng.normal(size=(2, 6, 32)).astype(np.float32)
+  k, v = (rng.normal(size=(2, 5, 2, 16)).astype(np.float32) for _ in range(2))
+  valid = np.array([[True, True, False, True, False], [False] * 5])
+  out = np.asarray(layer(s, k, v, valid, None, np.arange(5, dtype=np.float32)[None].repeat(2, 0)))
+  np.testing.assert_array_equal(out[1], s[1])  # no valid key: no update, not a bias
+  assert np.abs(out[0] - s[0]).max() > 1e-3

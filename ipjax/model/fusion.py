@@ -76,4 +76,6 @@ class LinearFusion(nnx.Module):
     kv = jnp.concatenate([k, v], axis=-1).reshape(k.shape[0], k.shape[1], -1).astype(jnp.float32)
     w = key_valid.astype(jnp.float32)[..., None]
     pooled = (kv * w).sum(1) / jnp.maximum(w.sum(1), 1.0)  # [N, 2 * kv_heads * head_dim]
-    return s + self.gamma(self.proj(pooled.astype(self.dtype)))[:, None, :]
+    # A row with no valid key (a padded frame) gets no update, not the projection's bias: as CrossFusion.
+    has_keys = (w.sum(1) > 0).astype(self.dtype)  # [N, 1]
+    return s + (self.gamma(self.proj(pooled.astype(self.dtype))) * has_keys)[:, None, :]
