@@ -67,6 +67,8 @@ H x W the resized size; padded observed frames sit after the valid ones and are 
   source, index       int32 [B]               which source directory and sample index
   sample_id           str [B]                 host-only (drop before device_put: `device_batch`)
   instruction         str [B]                 host-only: Sample.instruction_json()
+ with vlm_path set (post-training, the VLM in the step): its processed inputs, `vlm_*` keys, shapes in
+ ipjax/vlm/inloop.py (prompt tokens, M-RoPE positions, patch rows, token layout)
  with load_kv=True (L fused VLM layers, Ti = max_image_tokens, Tt = max_text_tokens):
   kv_image_k, kv_image_v  bfloat16 [B, L, S, Ti, kv_heads, head_dim]
   kv_image_mask       bool [B, S, Ti]         valid image tokens (row-major h x w grid)
@@ -143,6 +145,13 @@ class DataConfig:
   # (random ones in order when training, evenly spaced otherwise; the KV frames follow, an approximation
   # since the VLM saw all of them).
   extra_frames: str = "error"
+  # The VLM in the loop (post-training): a local HF Qwen3-VL folder whose processor prepares each sample's
+  # VLM inputs (`vlm_*` keys, ipjax/vlm/inloop.py; Ti = max_image_tokens, Tt = max_text_tokens) in place
+  # of stored KV. None: no VLM inputs.
+  vlm_path: str | None = None
+  vlm_max_tokens: int = 256  # the VLM image policy (as `ipjax.precompute --max-vlm-tokens`)
+  vlm_min_tokens: int = 64
+  vlm_max_seq_len: int = 0  # 0: S * (Ti + 2) + Tt + 16
 
   def __post_init__(self):
     if not self.sources:
@@ -161,6 +170,18 @@ class DataConfig:
       raise ValueError(f"image_dtype must be 'uint8' or 'float32', got {self.image_dtype!r}")
     if self.load_kv and any(s.kv is None for s in self.sources):
       raise ValueError("load_kv needs a kv directory for every source")
+    if self.load_kv and self.vlm_path:
+      raise ValueError("load_kv (stored KV) and vlm_path (the VLM's inputs) exclude each other")
+
+  def vlm_spec(self):
+    """The fixed sizes of the VLM inputs (ipjax.vlm.inloop.VLMInputSpec), or None without vlm_path."""
+    if not self.vlm_path:
+      return None
+    from ipjax.vlm.inloop import VLMInputSpec
+    return VLMInputSpec(path=self.vlm_path, max_frames=self.max_frames,
+                        max_image_tokens=self.max_image_tokens, max_text_tokens=self.max_text_tokens,
+                        max_tokens=self.vlm_max_tokens, min_tokens=self.vlm_min_tokens,
+                        max_seq_len=self.vlm_max_seq_len)
 
   @classmethod
   def from_any(cls, config) -> "DataConfig":
@@ -381,7 +402,27 @@ def prepare(sample: Sample, cfg: DataConfig, rng: np.random.Generator, train: bo
   ex["instruction"] = np.str_(sample.instruction_json())
   if cfg.load_kv:
     ex.update(_pad_kv(sid, kv, n_obs, cfg))
+  if cfg.vlm_path:
+    ex.update(_vlm_inputs(sample, cfg))
   return ex
+
+
+def _vlm_inputs(sample: Sample, cfg: DataConfig) -> dict[str, np.ndarray]:
+  """The VLM's inputs for the (kept) observed frames at their stored resolution, unaugmented, and the
+  instruction: what the precompute job would feed it."""
+  from ipjax.vlm import inloop
+  spec = cfg.vlm_spec()
+  instruction = sample.instruction_json()
+  why = inloop.check_instruction(spec, instruction)
+  if why:
+    raise SampleError(sample.sample_id, "instruction", why)
+  try:
+    return inloop.sample_inputs(sample.observed_images(), instruction, spec)
+  except (ValueError, KeyError) as e:
+    from ipjax.vlm.hf_kv import PolicyMismatch
+    if isinstance(e, PolicyMismatch):  # a setup error, not this sample's
+      raise
+    raise SampleError(sample.sample_id, "images", f"VLM inputs: {e}") from None
 
 
 def _subsample_frames(sample: Sample, kv: SampleKV | None, max_observed: int, rng: np.random.Generator | None
