@@ -8,6 +8,9 @@ import ml_collections
 # "frozen" parameters get no gradient and no optimizer state (ipjax/optim.py).
 TRAIN_ALL = [(".*", "train")]
 FREEZE_DINO = [(r"^aggregator\.patch_embed\.", "frozen"), (".*", "train")]
+# Post-training: the VLM's LoRA adapters and the whole geometric model train; the VLM's base weights
+# (every other `vlm.*` parameter) are frozen.
+LORA_AND_GEOMETRY = [(r"^vlm\..*\.lora_[ab]$", "train"), (r"^vlm\.", "frozen"), (".*", "train")]
 
 
 def base_config() -> ml_collections.ConfigDict:
@@ -22,7 +25,10 @@ def base_config() -> ml_collections.ConfigDict:
       attention="auto",          # ipjax/model/attention.py
       remat="full",              # none | dots | full
   ))
-  c.init = ml_collections.ConfigDict(dict(vggt_checkpoint=""))  # Orbax dir from `python -m convert.vggt`
+  c.init = ml_collections.ConfigDict(dict(
+      vggt_checkpoint="",        # Orbax dir from `python -m convert.vggt`
+      pretrain_checkpoint="",    # a run's exported `model/` dir (post-training starts from it)
+  ))
   c.data = ml_collections.ConfigDict(dict(
       sources=[],                # [{"path": records dir, "weight": w, "kv": KV dir}, ...]
       batch_size=8, max_frames=6, image_width=518, patch_size=14, num_workers=4,
@@ -32,8 +38,17 @@ def base_config() -> ml_collections.ConfigDict:
   # Built-in dataset: generate synthetic scenes and their KV (with the VLM below) when missing.
   c.synthetic = ml_collections.ConfigDict(dict(generate=False, dir="", scenes=0, samples_per_scene=8,
                                                width=128, height=96, workers=2))
-  c.vlm = ml_collections.ConfigDict(dict(path="", tiny_if_missing=False, layers=(8, 15, 23, 35), threads=1,
-                                        max_tokens=256, min_tokens=64))  # image policy (ipjax/vlm/image_policy.py)
+  c.vlm = ml_collections.ConfigDict(dict(
+      path="", tiny_if_missing=False, layers=(8, 15, 23, 35), threads=1,
+      max_tokens=256, min_tokens=64,  # image policy (ipjax/vlm/image_policy.py)
+      # The VLM inside the train step (post-training, ipjax/vlm/inloop.py) instead of stored KV.
+      in_loop=False,
+      checkpoint="",             # base weights as an Orbax dir (`python -m convert.qwen3vl`); "": from `path`
+      # LoRA on the text decoder's attention projections (ipjax/vlm/lora.py); rank 0: no adapters.
+      lora=dict(rank=0, alpha=32.0, dropout=0.0, targets=("q_proj", "k_proj", "v_proj", "o_proj")),
+      max_seq_len=0,             # padded prompt length; 0: frames x (tokens + 2) + instruction tokens + 16
+      export_hf=True,            # at the end also write the LoRA-merged HF folder `WORKDIR/vlm_hf`
+  ))
   c.optim = ml_collections.ConfigDict(dict(
       lr=2e-4, end_lr=1e-8, warmup_steps=8000, weight_decay=0.05, b1=0.9, b2=0.95, clip_norm=1.0,
       accum_steps=1, trainable=TRAIN_ALL,

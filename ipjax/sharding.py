@@ -89,12 +89,24 @@ PARAM_AXES: tuple[tuple[str, tuple[str, ...]], ...] = (
     (r"(q|k|v|o)_proj\.kernel$", ("embed", "heads")),
     (r"(gate|up)_proj\.kernel$", ("embed", "mlp")),
     (r"down_proj\.kernel$", ("mlp", "embed")),
+    # Qwen3-VL (post-training: the VLM under "vlm."): the decoder's q/k/v/o and SwiGLU match the rules
+    # above, the vision tower's qkv/proj those of the ViT; its MLPs and the LoRA adapters (A: in x rank,
+    # B: rank x out; the rank is tiny and stays whole) are here.
+    (r"mlp\.linear_fc1\.kernel$", ("embed", "mlp")),
+    (r"mlp\.linear_fc1\.bias$", ("mlp",)),
+    (r"mlp\.linear_fc2\.kernel$", ("mlp", "embed")),
+    (r"(q|k|v)_proj\.lora_a$", ("embed", "lora_rank")),
+    (r"(q|k|v)_proj\.lora_b$", ("lora_rank", "heads")),
+    (r"o_proj\.lora_a$", ("heads", "lora_rank")),
+    (r"o_proj\.lora_b$", ("lora_rank", "embed")),
+    (r"embed_tokens\.embedding$", ("vocab", "embed")),
 )
 
 # Logical axis -> mesh axis (MaxText-style). FSDP shards the model width; tensor parallelism splits
 # attention heads and MLP hidden units.
 LOGICAL_AXIS_RULES: dict[str, str | None] = {
     "layers": None, "embed": "fsdp", "qkv": "tensor", "heads": "tensor", "mlp": "tensor",
+    "lora_rank": None, "vocab": "tensor",
 }
 
 

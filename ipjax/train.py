@@ -7,6 +7,12 @@ Sections: config and hosts -> built-in data -> mesh -> data -> model and optimiz
 shardings) -> checkpoints -> train step -> evaluation -> loop. Parameters live in flat dicts
 `{dotted path: array}` (ipjax/params.py); only the trainable subset is differentiated and held by
 the optimizer, the frozen rest enters the step as constants.
+
+Post-training (`vlm.in_loop`, configs/posttrain.py): the Flax Qwen3-VL (ipjax/vlm/qwen3vl.py, with LoRA
+adapters when `vlm.lora.rank` > 0) is part of the parameters under the prefix `vlm.`; the step runs it on
+the loader's `vlm_*` inputs up to the last fused layer (ipjax/vlm/inloop.py), which gives the same
+`kv_*` arrays pre-training reads from disk, then the I-Perceive model and the losses. Its base weights
+are frozen by the trainability rules like any other parameter (no gradient, no optimizer state).
 """
 
 from __future__ import annotations
@@ -61,12 +67,15 @@ BENCH_GEOMETRY = dict(embed_dim=256, dino_depth=4, dino_heads=4, depth=6, num_he
                       camera_trunk_depth=2, camera_heads=4, dpt_features=64, dpt_out_channels=(32, 64, 128, 128))
 
 
-def model_config(config, kv_manifest: dict | None) -> IPerceiveConfig:
-  """The model from the config, with the VLM's KV shape read from the data's KV manifest."""
+def model_config(config, kv_manifest: dict | None, vlm_cfg=None) -> IPerceiveConfig:
+  """The model from the config, with the VLM's KV shape read from the data's KV manifest (pre-training)
+  or from the VLM's own config (`vlm_cfg`, a Qwen3VLConfig, when the VLM runs in the step)."""
   overrides = dict(config.model.iperceive)
   if kv_manifest:
     overrides.setdefault("vlm_layers", tuple(kv_manifest["layers"]))
     overrides.update(vlm_kv_heads=kv_manifest["kv_heads"], vlm_head_dim=kv_manifest["head_dim"])
+  if vlm_cfg is not None:
+    overrides.update(vlm_kv_heads=vlm_cfg.text.num_key_value_heads, vlm_head_dim=vlm_cfg.text.head_dim)
   for key in ("fusion_layers", "vlm_layers"):
     if key in overrides:
       overrides[key] = tuple(overrides[key])
@@ -112,13 +121,27 @@ def ensure_builtin_data(config) -> None:
 
 
 def kv_manifest(config) -> dict | None:
-  if not config.data.load_kv:
+  if not config.data.load_kv or in_loop(config):
     return None
   path = os.path.join(config.data.sources[0]["kv"], "kv_manifest.json")
   if not os.path.exists(path):
     raise TrainingError(f"no KV manifest at {path}: run `python -m ipjax.precompute` for this data first")
   with open(path) as f:
     return json.load(f)
+
+
+def in_loop(config) -> bool:
+  """Whether the VLM runs inside the train step (post-training) rather than being read as stored KV."""
+  return bool(config.vlm.get("in_loop", False))
+
+
+def data_config(config) -> dict:
+  """The loader's config: `config.data`, plus the VLM folder and image policy when the VLM is in the loop."""
+  d = dict(config.data)
+  if in_loop(config):
+    d.update(load_kv=False, vlm_path=config.vlm.path, vlm_max_tokens=config.vlm.max_tokens,
+             vlm_min_tokens=config.vlm.min_tokens, vlm_max_seq_len=config.vlm.max_seq_len)
+  return d
 
 
 # ============================================================================ batches -> model
@@ -173,6 +196,17 @@ class Run:
   train_step: object
   eval_step: object
   tx: optax.GradientTransformation
+  vlm_module: ModuleDef | None = None  # the Flax Qwen3-VL when it runs in the step (params under "vlm.")
+
+
+VLM_PREFIX = "vlm."
+
+
+def split_vlm(params: dict) -> tuple[dict, dict]:
+  """{dotted path: array} -> (I-Perceive params, VLM params with the "vlm." prefix removed)."""
+  geo = {k: v for k, v in params.items() if not k.startswith(VLM_PREFIX)}
+  vlm = {k[len(VLM_PREFIX):]: v for k, v in params.items() if k.startswith(VLM_PREFIX)}
+  return geo, vlm
 
 
 def build(config, workdir: str, devices=None, abstract_only: bool = False) -> Run:
@@ -182,14 +216,22 @@ def build(config, workdir: str, devices=None, abstract_only: bool = False) -> Ru
   steps and reading XLA's memory analysis of a model too large for this machine.
   """
   mesh = sharding.make_mesh(devices=devices, **dict(config.mesh))
-  model_cfg = model_config(config, kv_manifest(config))
+  vlm_cfg = vlm_config(config) if in_loop(config) else None
+  model_cfg = model_config(config, kv_manifest(config), vlm_cfg)
   dtype = jnp.dtype(config.model.dtype)
   factory = lambda rngs: IPerceive(model_cfg, dtype=dtype, attention_impl=config.model.attention,
                                    remat=config.model.remat, rngs=rngs)
   from ipjax.model.init import abstract
   module = ModuleDef(abstract(factory))
-  shapes = module.shapes()
+  geo_shapes = module.shapes()
+  shapes = dict(geo_shapes)
+  vlm_module = vlm_abstract = None
+  if vlm_cfg is not None:
+    vlm_abstract = abstract(vlm_factory(config, vlm_cfg, model_cfg, dtype))
+    vlm_module = ModuleDef(vlm_abstract)
+    shapes.update({VLM_PREFIX + k: v for k, v in vlm_module.shapes().items()})
   param_sh = sharding.param_shardings(shapes, mesh)
+  geo_sh = {k: param_sh[k] for k in geo_shapes}
   rules = [tuple(r) for r in config.optim.trainable]
 
   # --- parameters: initialised directly in their shardings, then VGGT weights where given.
@@ -198,7 +240,7 @@ def build(config, workdir: str, devices=None, abstract_only: bool = False) -> Ru
     from flax import nnx
     from ipjax.params import params_of
     return params_of(factory(nnx.Rngs(key)))
-  init_params = jax.jit(init_params.__wrapped__, out_shardings=param_sh)
+  init_params = jax.jit(init_params.__wrapped__, out_shardings=geo_sh)
   with jax.set_mesh(mesh):
     if abstract_only:
       params = {k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=param_sh[k]) for k, v in shapes.items()}
@@ -206,6 +248,10 @@ def build(config, workdir: str, devices=None, abstract_only: bool = False) -> Ru
       params = init_params(jax.random.key(config.seed, impl="unsafe_rbg"))
   if config.init.vggt_checkpoint and not abstract_only:
     params = init_from_vggt_checkpoint(module, params, config.init.vggt_checkpoint)
+  if config.init.get("pretrain_checkpoint") and not abstract_only:
+    params = init_from_pretrain_checkpoint(params, geo_sh, config.init.pretrain_checkpoint, model_cfg)
+  if vlm_module is not None and not abstract_only:
+    params.update(load_vlm_params(config, vlm_abstract, vlm_module, param_sh))
   trainable, frozen = split_by_label(params, rules)
   if not trainable:
     raise TrainingError("the trainability rules freeze every parameter")
@@ -232,27 +278,42 @@ def build(config, workdir: str, devices=None, abstract_only: bool = False) -> Ru
   loss_cfg = losses.LossConfig(**dict(config.loss))
   patch = model_cfg.geometry.patch_size
   accum = config.optim.accum_steps
+  from ipjax.vlm.lora import LoRAConfig
+  lora = LoRAConfig.from_mapping(config.vlm.lora) if vlm_module is not None else None
+  uses_dropout = lora is not None and lora.dropout > 0
 
-  def loss_fn(p, frozen_p, micro):
-    model = module.merge({**p, **frozen_p})
-    out = model(*model_inputs(micro, patch))
+  def forward(params, micro, key):
+    """The model's outputs; with the VLM in the loop, its KV first (dropout on its adapters with `key`)."""
+    geo, vlm = split_vlm(params)
+    if vlm_module is not None:
+      from ipjax.vlm.inloop import vlm_kv
+      micro = {**micro, **vlm_kv(vlm_module.merge(vlm), micro, key)}
+    return module.merge(geo)(*model_inputs(micro, patch))
+
+  def loss_fn(p, frozen_p, micro, key):
+    out = forward({**p, **frozen_p}, micro, key)
     total, metrics = losses.total_loss(out, loss_targets(micro), loss_cfg, patch)
     return total, metrics
 
   def train_step(state, frozen_p, batch):
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+    # Dropout draws depend on (seed, step) only, so a resumed run repeats them.
+    key = jax.random.fold_in(jax.random.wrap_key_data(state["rng"]), state["step"]) if uses_dropout else None
     if accum == 1:
-      (loss, metrics), grads = grad_fn(state["params"], frozen_p, batch)
+      (loss, metrics), grads = grad_fn(state["params"], frozen_p, batch, key)
     else:  # micro-batches: [B, ...] -> [accum, B / accum, ...], gradients averaged
       micro = jax.tree.map(lambda x: x.reshape((accum, x.shape[0] // accum) + x.shape[1:]), batch)
+      micro_key = lambda i: None if key is None else jax.random.fold_in(key, i)
 
-      def body(acc, mb):
-        (l, m), g = grad_fn(state["params"], frozen_p, mb)
+      def body(acc, xs):
+        mb, i = xs
+        (l, m), g = grad_fn(state["params"], frozen_p, mb, micro_key(i))
         return jax.tree.map(jnp.add, acc, (l, m, g)), None
 
-      zeros = jax.eval_shape(lambda: grad_fn(state["params"], frozen_p, jax.tree.map(lambda x: x[0], micro)))
+      zeros = jax.eval_shape(lambda: grad_fn(state["params"], frozen_p, jax.tree.map(lambda x: x[0], micro),
+                                             micro_key(0)))
       zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), ((zeros[0][0], zeros[0][1], zeros[1])))
-      (loss, metrics, grads), _ = jax.lax.scan(body, zeros, micro)
+      (loss, metrics, grads), _ = jax.lax.scan(body, zeros, (micro, jnp.arange(accum)))
       loss, metrics, grads = jax.tree.map(lambda x: x / accum, (loss, metrics, grads))
     grad_norm = optax.global_norm(grads)
     finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
@@ -266,8 +327,7 @@ def build(config, workdir: str, devices=None, abstract_only: bool = False) -> Ru
     return new_state, metrics
 
   def eval_step(state, frozen_p, batch):
-    model = module.merge({**state["params"], **frozen_p})
-    out = model(*model_inputs(batch, patch))
+    out = forward({**state["params"], **frozen_p}, batch, None)
     _, metrics = losses.total_loss(out, loss_targets(batch), loss_cfg, patch)
     return {**metrics, **pose_errors(out["target_pose_enc"], batch)}
 
@@ -275,7 +335,105 @@ def build(config, workdir: str, devices=None, abstract_only: bool = False) -> Ru
   train_step = jax.jit(train_step, in_shardings=(state_sh, frozen_sh, batch_sh),
                        out_shardings=(state_sh, replicated), donate_argnums=(0,))
   eval_step = jax.jit(eval_step, in_shardings=(state_sh, frozen_sh, batch_sh), out_shardings=replicated)
-  return Run(config, model_cfg, mesh, module, frozen, state, state_sh, batch_sh, train_step, eval_step, tx)
+  return Run(config, model_cfg, mesh, module, frozen, state, state_sh, batch_sh, train_step, eval_step, tx,
+             vlm_module=vlm_module)
+
+
+def vlm_config(config):
+  """The Qwen3-VL architecture of `vlm.path` (its config.json)."""
+  from ipjax.vlm.qwen3vl import Qwen3VLConfig
+  try:
+    return Qwen3VLConfig.from_pretrained(config.vlm.path)
+  except (OSError, ValueError, KeyError) as e:
+    raise TrainingError(f"vlm.path {config.vlm.path!r}: cannot read a Qwen3-VL config.json ({e})") from None
+
+
+def vlm_factory(config, vlm_cfg, model_cfg: IPerceiveConfig, dtype):
+  """The Flax Qwen3-VL of the step: KV of the fused layers, LoRA from `vlm.lora`, the model's dtype/remat."""
+  from ipjax.vlm.lora import LoRAConfig
+  from ipjax.vlm.qwen3vl import Qwen3VL
+  layers = tuple(model_cfg.vlm_layers)
+  if list(layers) != sorted(set(layers)) or layers[-1] >= vlm_cfg.text.num_hidden_layers:
+    raise TrainingError(f"model vlm_layers {list(layers)} must increase and lie below the VLM's "
+                        f"{vlm_cfg.text.num_hidden_layers} decoder layers")
+  try:
+    lora = LoRAConfig.from_mapping(config.vlm.lora)
+  except (TypeError, ValueError) as e:
+    raise TrainingError(f"bad vlm.lora: {e}") from None
+  return lambda rngs: Qwen3VL(vlm_cfg, kv_layers=layers, dtype=dtype, attention_impl=config.model.attention,
+                              remat=config.model.remat, lora=lora, rngs=rngs)
+
+
+def load_vlm_params(config, vlm_abstract, vlm_module: ModuleDef, param_sh: dict) -> dict:
+  """The VLM's parameters under "vlm.", in their shardings: base weights from `vlm.checkpoint` (Orbax, from
+  `python -m convert.qwen3vl`) or imported from the HF folder `vlm.path`, plus fresh adapters (B = 0)."""
+  from ipjax.params import undotted
+  from ipjax.vlm.lora import adapter_state
+  adapters = {dotted(k): v for k, v in adapter_state(vlm_abstract, seed=config.seed).items()}
+  want = {k: v for k, v in vlm_module.shapes().items() if k not in adapters}
+  if config.vlm.checkpoint:
+    abstract = {undotted(k): jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=param_sh[VLM_PREFIX + k])
+                for k, v in want.items()}
+    try:
+      base = {dotted(k): v for k, v in load_params(config.vlm.checkpoint, abstract).items()}
+    except Exception as e:  # noqa: BLE001 -- Orbax raises many types for a missing or mismatched checkpoint
+      raise TrainingError(f"vlm.checkpoint {config.vlm.checkpoint}: cannot restore the VLM weights "
+                          f"({type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''})") from None
+  else:
+    from convert.mapping import ConversionError
+    from convert.qwen3vl import import_hf
+    try:
+      base = {dotted(k): v for k, v in import_hf(config.vlm.path)[0].items()}
+    except (ConversionError, FileNotFoundError, ValueError) as e:
+      raise TrainingError(f"vlm.path {config.vlm.path}: {' '.join(str(e).split())[:400]}") from None
+  missing, extra = sorted(set(want) - set(base)), sorted(set(base) - set(want))
+  if missing or extra:
+    raise TrainingError(f"VLM weights do not match the model: missing {missing[:3]}, unexpected {extra[:3]}")
+  out = {}
+  for k, v in {**base, **adapters}.items():
+    sh = param_sh[VLM_PREFIX + k]
+    out[VLM_PREFIX + k] = v if isinstance(v, jax.Array) and v.sharding == sh else jax.device_put(
+        np.asarray(v, np.float32), sh)
+  n_base, n_lora = sum(int(np.prod(v.shape)) for v in want.values()), sum(v.size for v in adapters.values())
+  print(f"VLM {config.vlm.path or config.vlm.checkpoint}: {n_base:,} base params (frozen), {n_lora:,} LoRA "
+        f"params", flush=True)
+  return out
+
+
+def init_from_pretrain_checkpoint(params: dict, shardings: dict, path: str,
+                                  model_cfg: IPerceiveConfig) -> dict:
+  """Every I-Perceive parameter from a pre-training run's exported `model/` directory (Orbax parameters +
+  model_config.json, as `export_model` writes it), into its sharding; the saved model config must equal
+  this run's."""
+  from ipjax.model.config import to_dict
+  from ipjax.params import undotted
+  cfg_file = os.path.join(path, "model_config.json")
+  if not os.path.isfile(cfg_file):
+    raise TrainingError(f"init.pretrain_checkpoint {path}: no model_config.json there (give the model/ "
+                        f"directory a pre-training run exports)")
+  with open(cfg_file) as f:
+    saved = json.load(f)
+  diff = _config_diff(saved, json.loads(json.dumps(to_dict(model_cfg))))
+  if diff:
+    raise TrainingError(f"init.pretrain_checkpoint {path}: its model differs from this config's: "
+                        + "; ".join(diff[:5]))
+  geo = {k: v for k, v in params.items() if not k.startswith(VLM_PREFIX)}
+  abstract = {undotted(k): jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=shardings[k])
+              for k, v in geo.items()}
+  try:
+    restored = load_params(path, abstract)
+  except Exception as e:  # noqa: BLE001 -- Orbax raises many types for a missing or damaged checkpoint
+    raise TrainingError(f"init.pretrain_checkpoint {path}: cannot restore the parameters "
+                        f"({type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''})") from None
+  print(f"initialised from pre-training checkpoint {path}: {len(restored)} tensors", flush=True)
+  return {**params, **{dotted(k): v for k, v in restored.items()}}
+
+
+def _config_diff(have, want, prefix: str = "") -> list[str]:
+  if isinstance(have, dict) and isinstance(want, dict):
+    return [d for k in sorted(set(have) | set(want))
+            for d in _config_diff(have.get(k), want.get(k), f"{prefix}{k}.")]
+  return [] if have == want else [f"{prefix[:-1]} is {have!r} there, {want!r} here"]
 
 
 def init_from_vggt_checkpoint(module: ModuleDef, params: dict, path: str) -> dict:
@@ -303,8 +461,47 @@ def export_model(run: "Run", state: dict, directory: str) -> None:
   from ipjax.params import undotted
   if jax.process_index() == 0 and os.path.exists(directory):
     shutil.rmtree(directory)
-  params = {undotted(k): v for k, v in {**state["params"], **run.frozen}.items()}
-  save_checkpoint(directory, params, run.model_cfg)
+  geo, _ = split_vlm({**state["params"], **run.frozen})
+  save_checkpoint(directory, {undotted(k): v for k, v in geo.items()}, run.model_cfg)
+
+
+def export_vlm(run: "Run", state: dict, workdir: str) -> None:
+  """The post-trained VLM: `WORKDIR/vlm/`, its parameters (base weights and LoRA adapters, the Orbax layout
+  of `python -m convert.qwen3vl`) with `hf_config.json` and `lora.json`; and with `vlm.export_hf`
+  `WORKDIR/vlm_hf/`, the adapters merged into an HF folder (what `ipjax.predict --vlm` takes). The same
+  merge by hand: `python -m convert.qwen3vl --to-hf WORKDIR/vlm OUT --base VLM_DIR --lora-alpha ALPHA`."""
+  import shutil
+
+  from ipjax.checkpoint import save_params
+  from ipjax.params import undotted
+  config = run.config
+  _, vlm = split_vlm({**state["params"], **run.frozen})
+  out = os.path.join(workdir, "vlm")
+  is_main = jax.process_index() == 0
+  if is_main and os.path.exists(out):
+    shutil.rmtree(out)
+  save_params(out, {undotted(k): v for k, v in vlm.items()})
+  with open(os.path.join(config.vlm.path, "config.json")) as f:
+    hf_config = json.load(f)
+  lora = dict(config.vlm.lora)
+  if is_main:
+    with open(os.path.join(out, "hf_config.json"), "w") as f:
+      json.dump(hf_config, f, indent=2)
+    with open(os.path.join(out, "lora.json"), "w") as f:
+      json.dump({**lora, "targets": list(lora["targets"]), "base": os.path.abspath(config.vlm.path)}, f,
+                indent=2)
+  if not config.vlm.export_hf or not is_main:
+    return
+  if jax.process_count() > 1:
+    print(f"multi-host run: merge the adapters with `python -m convert.qwen3vl --to-hf {out} OUT "
+          f"--base {config.vlm.path} --lora-alpha {lora['alpha']}`", flush=True)
+    return
+  from convert.qwen3vl import export_hf
+  hf = os.path.join(workdir, "vlm_hf")
+  if os.path.exists(hf):
+    shutil.rmtree(hf)
+  export_hf({undotted(k): np.asarray(v) for k, v in vlm.items()}, hf_config, hf, base=config.vlm.path,
+            lora_alpha=float(lora["alpha"]) if int(lora["rank"]) > 0 else None)
 
 
 def optimizer_steps(opt_state) -> jax.Array:
@@ -326,7 +523,7 @@ def train(config, workdir: str) -> dict:
   maybe_initialize_distributed()
   is_main = jax.process_index() == 0
   ensure_builtin_data(config)
-  data_cfg = dict(config.data)
+  data_cfg = data_config(config)
   train_loader = make_loader(data_cfg, "train", jax.process_index(), jax.process_count(), seed=config.seed)
   if config.schedule.steps <= 0:  # epochs -> steps from the data's size
     n_train = sum(_split_count(s["path"], "train") for s in config.data.sources)
@@ -404,6 +601,8 @@ def train(config, workdir: str) -> dict:
         return metrics
       ckpts.save(done, state, train_loader.get_state(), force=done == total)
     export_model(run, state, os.path.join(workdir, "model"))
+    if run.vlm_module is not None:
+      export_vlm(run, state, workdir)
     if is_main:
       observe.plot_metrics(workdir)
   finally:
@@ -419,7 +618,7 @@ def train(config, workdir: str) -> dict:
 def evaluate(run: Run, state: dict, config) -> dict:
   """Mean losses and target pose errors over the first `eval_data.batches` batches of the eval split."""
   from ipjax.data.pipeline import make_loader
-  data_cfg = {**dict(config.data), "augment": False, "shuffle": False, "repeat": False, "num_workers": 0}
+  data_cfg = {**data_config(config), "augment": False, "shuffle": False, "repeat": False, "num_workers": 0}
   results = []
   with make_loader(data_cfg, config.eval_data.split, jax.process_index(), jax.process_count()) as loader:
     for i, batch in enumerate(loader):
