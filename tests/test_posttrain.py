@@ -80,7 +80,8 @@ def test_in_loop_kv_equals_the_precomputed_kv():
   c = pretrain.get_config("smoke")
   common = dict(sources=[dict(path=SMOKE_DATA, weight=1.0, kv=SMOKE_DATA + "_kv")], batch_size=3,
                 max_frames=6, image_width=c.data.image_width, num_workers=0,
-                max_image_tokens=c.data.max_image_tokens, max_text_tokens=c.data.max_text_tokens, augment=False, shuffle=False, repeat=False)
+                max_image_tokens=c.data.max_image_tokens, max_text_tokens=c.data.max_text_tokens,
+                augment=False, shuffle=False, repeat=False)
   with make_loader({**common, "load_kv": True}, "val") as loader:
     stored = next(loader)
   vlm_data = {**common, "vlm_path": TINY_VLM, "vlm_max_tokens": c.vlm.max_tokens,
@@ -218,3 +219,31 @@ def test_only_adapters_and_geometric_params_move_base_vlm_has_no_optimizer_state
   for proj in config.vlm.lora.targets:
     assert f"vlm.language_model.layers.self_attn.{proj}.lora_b" in moved
   assert {"fusion.q_proj.kernel", "aggregator.frame_blocks.attn.qkv.kernel"} <= moved
+
+
+def test_sharding_rules_cover_the_vlm_and_its_adapters():
+  """Under fsdp x tensor = 2 x 2 the VLM's matrices split their width over fsdp and their heads / hidden units
+  over tensor like the geometric model's; adapters split along their projection's dims, never the rank."""
+  import types
+
+  from ipjax import sharding
+  from ipjax.model.init import abstract
+  from ipjax.params import ModuleDef
+  from ipjax.vlm import qwen3vl as q
+  from ipjax.vlm.lora import LoRAConfig
+  cfg = q.Qwen3VLConfig.from_pretrained(TINY_VLM)
+  factory = lambda r: q.Qwen3VL(cfg, kv_layers=(8, 35), lora=LoRAConfig(rank=4), rngs=r)
+  shapes = ModuleDef(abstract(factory)).shapes()
+  mesh = types.SimpleNamespace(shape={"data": 1, "fsdp": 2, "tensor": 2})
+  spec = {k: tuple(sharding.param_spec("vlm." + k, v.shape, mesh)) for k, v in shapes.items()}
+  attn = "language_model.layers.self_attn."
+  assert spec[attn + "q_proj.kernel"] == (None, "fsdp", "tensor")
+  assert spec[attn + "q_proj.lora_a"] == (None, "fsdp", None)
+  assert spec[attn + "k_proj.lora_b"] == (None, None, "tensor")
+  assert spec[attn + "o_proj.lora_a"] == (None, "tensor", None)
+  assert spec[attn + "o_proj.lora_b"] == (None, None, "fsdp")
+  assert spec["language_model.layers.mlp.down_proj.kernel"] == (None, "tensor", "fsdp")
+  assert spec["visual.blocks.attn.qkv.kernel"] == (None, "fsdp", "tensor")
+  assert spec["visual.blocks.mlp.linear_fc1.kernel"] == (None, "fsdp", "tensor")
+  assert spec["visual.blocks.mlp.linear_fc2.kernel"] == (None, "tensor", "fsdp")
+  assert spec["language_model.embed_tokens.embedding"] == ("tensor", "fsdp")
