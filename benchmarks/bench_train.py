@@ -6,8 +6,10 @@
 speed: the real train step (`ipjax.train.build`) on loader batches of the built-in synthetic data,
 MFU = XLA's FLOPs of the step / step time / the f32 matmul peak measured in the same run.
 memory: 8 fake CPU devices, mesh fsdp=8, the full-size model (VGGT-1B geometry, Qwen3-VL-4B KV
-shapes), bf16 compute, full remat, one sample of 4 frames at 518x392 per device; XLA's memory
-analysis of the compiled step (arguments = params + optimizer state + batch shard, temporaries).
+shapes), bf16 compute, full remat, one sample of 4 frames (`--frames 1,4`: each count) at 518x392 per
+device; XLA's memory analysis of the compiled step (arguments = params + optimizer state + batch
+shard, temporaries). This is the CPU compiler's plan: its attention materialises the score matrix,
+which a GPU's fused attention (`--attention cudnn` there) does not.
 Writes benchmarks/results/train_<part>.json.
 """
 
@@ -77,9 +79,10 @@ c = get_config()
 c.mesh.update(dict(data=1, fsdp=8, tensor=1))
 c.data.load_kv = False
 c.model.iperceive = dict(vlm_kv_heads=8, vlm_head_dim=128)
+c.model.attention = {attention!r}
 c.schedule.steps = 1000
 run = T.build(c, "/tmp/bench_mem", abstract_only=True)
-B, S, H, W, L, Ti, Tt, kvh, hd = 8, 4, 392, 518, 4, 192, 64, 8, 128
+B, S, H, W, L, Ti, Tt, kvh, hd = 8, {frames}, 392, 518, 4, 192, 64, 8, 128
 T1 = S + 1
 sh = run.batch_sharding
 spec = dict(images=((B, S, H, W, 3), jnp.uint8), frame_mask=((B, S), bool), crop_box=((B, S, 4), jnp.float32),
@@ -100,26 +103,37 @@ print(json.dumps(dict(argument_gib=gib(m.argument_size_in_bytes), output_gib=gib
                       temp_gib=gib(m.temp_size_in_bytes), alias_gib=gib(m.alias_size_in_bytes),
                       per_device_total_gib=gib(m.argument_size_in_bytes + m.temp_size_in_bytes
                                                + m.output_size_in_bytes - m.alias_size_in_bytes),
+                      frames=S, attention=c.model.attention,
                       params=sum(int(__import__("numpy").prod(v.shape)) for v in {{**run.state["params"], **run.frozen}}.values()))))
 """
 
 
-def memory() -> dict:
+def memory(frames: list[int], attention: str) -> dict:
+  """One compile per observed-frame count (each in its own process: 8 fake devices need a fresh jax)."""
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  proc = subprocess.run([sys.executable, "-c", MEMORY.format(root=root)], capture_output=True, text=True)
-  if proc.returncode:
-    raise RuntimeError(proc.stderr[-3000:])
-  res = json.loads(proc.stdout.strip().splitlines()[-1])
-  print(table([{k: f"{v:.2f}" if isinstance(v, float) else v for k, v in res.items()}], list(res)))
-  return res
+  rows = []
+  for n in frames:
+    script = MEMORY.format(root=root, frames=n, attention=attention)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    if proc.returncode:
+      raise RuntimeError(proc.stderr[-3000:])
+    rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    print(table([{k: f"{v:.2f}" if isinstance(v, float) else v for k, v in rows[-1].items()}], list(rows[-1])),
+          flush=True)
+  return {"rows": rows}
 
 
 def main() -> int:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("--part", choices=["speed", "memory"], required=True)
   parser.add_argument("--steps", type=int, default=10)
+  parser.add_argument("--frames", default="4", help="memory: observed frames per sample, comma list")
+  parser.add_argument("--attention", default="auto", help="memory: attention implementation (model.attention)")
   args = parser.parse_args()
-  result = speed(args.steps) if args.part == "speed" else memory()
+  if args.part == "speed":
+    result = speed(args.steps)
+  else:
+    result = memory([int(v) for v in args.frames.split(",")], args.attention)
   print("wrote", write_json(f"train_{args.part}.json", {"machine": machine(), **result}))
   return 0
 

@@ -7,8 +7,12 @@ wants; passing head-major arrays there silently attends over the wrong axis). Im
 - "cudnn":      `jax.nn.dot_product_attention(implementation="cudnn")`, fused flash kernel on NVIDIA GPUs
                 (bf16/fp16 inputs).
 - "head_major": explicit transpose to `[B, H, T, D]`, two batched matmuls and an fp32 softmax. On CPU
-                this is ~1.6x faster than "xla" (the score matmul gets a contiguous layout), see
-                benchmarks/bench_attention.py.
+                this is ~1.6x faster than "xla" (the score matmul gets a contiguous layout).
+- "chunked":    head_major over blocks of QUERY_CHUNK queries, one block at a time (`lax.map`), each
+                block rematerialised in the backward pass: the exact softmax (every block sees all keys)
+                with score memory O(chunk x T_k) instead of O(T_q x T_k). For long global attention
+                where no fused kernel exists (CPU, or TPU without a Pallas kernel): VGGT-1B's global
+                layers over 5 frames of 392x518 have 10,385 tokens, a 6.9 GB float32 score matrix.
 - "auto":       cudnn on GPU for half-precision inputs, head_major on CPU, xla elsewhere (TPU: XLA fuses
                 well; a Pallas splash kernel can be registered in `IMPLEMENTATIONS`).
 
@@ -53,6 +57,21 @@ def _head_major(q: Array, k: Array, v: Array, key_mask: Array | None, scale: flo
   return jnp.swapaxes(out, 1, 2)
 
 
+QUERY_CHUNK = 1024
+
+
+def _chunked(q: Array, k: Array, v: Array, key_mask: Array | None, scale: float) -> Array:
+  b, tq, h, d = q.shape
+  if tq <= QUERY_CHUNK:
+    return _head_major(q, k, v, key_mask, scale)
+  n = -(-tq // QUERY_CHUNK)
+  qp = jnp.pad(q, ((0, 0), (0, n * QUERY_CHUNK - tq), (0, 0), (0, 0)))  # padded queries are dropped below
+  blocks = jnp.moveaxis(qp.reshape(b, n, QUERY_CHUNK, h, d), 1, 0)  # [n, B, chunk, H, D]
+  block = jax.checkpoint(lambda qb: _head_major(qb, k, v, key_mask, scale))
+  out = jax.lax.map(block, blocks)  # [n, B, chunk, H, D]
+  return jnp.moveaxis(out, 0, 1).reshape(b, n * QUERY_CHUNK, h, d)[:, :tq]
+
+
 def _auto(q: Array, k: Array, v: Array, key_mask: Array | None, scale: float) -> Array:
   platform = jax.devices()[0].platform
   if platform == "gpu" and q.dtype in (jnp.bfloat16, jnp.float16):
@@ -63,7 +82,7 @@ def _auto(q: Array, k: Array, v: Array, key_mask: Array | None, scale: float) ->
 
 
 IMPLEMENTATIONS: dict[str, Callable[..., Array]] = {
-    "xla": _xla, "cudnn": _cudnn, "head_major": _head_major, "auto": _auto,
+    "xla": _xla, "cudnn": _cudnn, "head_major": _head_major, "chunked": _chunked, "auto": _auto,
 }
 
 
