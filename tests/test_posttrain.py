@@ -195,6 +195,14 @@ def test_only_adapters_and_geometric_params_move_base_vlm_has_no_optimizer_state
   opt_size = sum(x.size for x in jax.tree.leaves(run.state["opt"]))
   train_size = sum(x.size for x in run.state["params"].values())
   assert train_size * 2 <= opt_size <= train_size * 2 + 64  # Adam moments of the trainable set (+ counts)
+  # The same base weights from an Orbax directory of `python -m convert.qwen3vl` (vlm.checkpoint).
+  from ipjax.checkpoint import save_params
+  save_params(str(tmp_path / "vlm_flax"), cq.import_hf(TINY_VLM)[0])
+  other = T.build(post_config(pretrained, **{"vlm.checkpoint": str(tmp_path / "vlm_flax")}), str(tmp_path))
+  assert set(other.frozen) == set(run.frozen)
+  for k, v in hf.items():
+    np.testing.assert_array_equal(np.asarray(other.frozen[k]), v)
+  del other
   # Step 0 of the geometric model is the pre-training checkpoint's.
   from ipjax.checkpoint import load_params
   saved = load_params(os.path.join(pretrained, "model"))
