@@ -33,11 +33,17 @@ def get_config(arg: str | None = None):
   c.model.dtype = "float32"
   c.model.remat = "none"
   c.model.iperceive = dict(fusion_layers=(0, 2), vlm_layers=(8, 35))
+  if variant == "tiny":
+    # 64 channels and 6 layers (the test size has 32 and 4): its depth and point losses kept falling
+    # where the test size's flattened; with ~100 tokens per frame the step costs little more.
+    c.model.geometry = dict(embed_dim=64, num_heads=4, dino_heads=4, depth=6, dpt_layers=(1, 3, 4, 5),
+                            camera_heads=4)
+    c.model.iperceive = dict(fusion_layers=(0, 3), vlm_layers=(8, 35))
   c.vlm.layers = (8, 35)
   c.vlm.tiny_if_missing = True
   c.synthetic.generate = True
   c.synthetic.dir = "data/synthetic_tiny"
-  c.synthetic.scenes = 24
+  c.synthetic.scenes = 96  # 608 train / 80 val / 80 test samples: 24 scenes were too few to generalise
   c.synthetic.samples_per_scene = 8
   c.vlm.path = "data/tiny_vlm"
   c.vlm.max_tokens, c.vlm.min_tokens = 16, 4
@@ -53,10 +59,10 @@ def get_config(arg: str | None = None):
   c.optim.warmup_steps = 20
   c.optim.b2 = 0.999
   c.schedule.epochs = 0.0
-  c.schedule.steps = 300
-  c.ckpt.every = 100
+  c.schedule.steps = 600  # a 1500-step run ended where this one does (README, "Evaluate")
+  c.ckpt.every = 200
   c.log.every = 10
-  c.log.eval_every = 100
+  c.log.eval_every = 200
   c.eval_data.batches = 4
   if variant == "smoke":
     c.synthetic.dir = "data/synthetic_smoke"
