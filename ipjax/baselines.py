@@ -13,6 +13,9 @@ to one predicted camera-to-world pose in the scene's world frame (metres) and a 
   visible when the segment to it crosses no occupied voxel before its own neighbourhood). The best
   score wins; ties go to the nearer distance. It ignores the instruction's wording (which side, what
   intent), so it is a strong reference for "see the object" and a weak one for "see it as asked".
+- `FaceTarget`: stays at the start camera's position and turns to look at the target box's centre
+  (knows the box, as BoxNBV does): what localising the target alone, without moving, is worth. The
+  gap between it and `StartPose` is what a model must learn by grounding the instruction.
 """
 
 from __future__ import annotations
@@ -131,4 +134,16 @@ class BoxNBV:
     return best, {"nbv_feasible": feasible, "nbv_score": best_score}
 
 
-BASELINES = {"start": StartPose, "nbv": BoxNBV}
+class FaceTarget:
+  name = "face"
+  label = "Face the target (box-aware)"
+
+  def __call__(self, case: Case) -> tuple[np.ndarray, dict]:
+    s = case.sample
+    if s.target_box is None:
+      raise ValueError(f"sample {s.sample_id!r}: the face-target baseline needs target_box")
+    eye = np.asarray(s.cam_to_world[0][:3, 3], np.float64)
+    return geometry.look_at_cam_to_world(eye, np.asarray(s.target_box[:3], np.float64)), {}
+
+
+BASELINES = {"start": StartPose, "nbv": BoxNBV, "face": FaceTarget}

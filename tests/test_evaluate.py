@@ -10,7 +10,8 @@ import pytest
 
 from ipjax import evaluate, geometry
 from ipjax import metrics as M
-from ipjax.baselines import MAX_EYE_HEIGHT, MIN_EYE_HEIGHT, BoxNBV, Case, StartPose, box_surface_voxels
+from ipjax.baselines import (MAX_EYE_HEIGHT, MIN_EYE_HEIGHT, BoxNBV, Case, FaceTarget, StartPose,
+                             box_surface_voxels)
 from ipjax.data import records
 from ipjax.data.synthetic import load_scene
 from tests import eval_helpers as H
@@ -152,6 +153,25 @@ def test_nbv_picks_the_best_feasible_candidate():
   unit = to_centre / np.linalg.norm(to_centre)
   assert np.linalg.norm(np.cross(axis, unit)) < 1e-9 and axis @ unit > 0
   assert not grid.in_collision(chosen[:3, 3])
+
+
+def test_face_target_turns_in_place_towards_the_box_centre():
+  scene = scene_with(CRATE)
+  grid = M.SceneGrid(scene.occupancy())
+  f = 32 / math.tan(math.radians(30))
+  k = geometry.intrinsics_matrix(f, f, 32, 24)
+  eye = np.array([5.0, 3.0, 1.5])
+  start = geometry.look_at_cam_to_world(eye, 2 * eye - CRATE.box()[:3])  # facing away from the crate
+  from ipjax.data.schema import Sample
+  sample = Sample("t-000", "t", np.zeros((2, 48, 64, 3), np.uint8), np.stack([start, start]),
+                  np.stack([k, k]), {"text": "look at the crate"}, target_object_id=CRATE.instance_id,
+                  target_box=CRATE.box())
+  c2w, _ = FaceTarget()(Case(sample, scene, grid))
+  np.testing.assert_allclose(c2w[:3, 3], start[:3, 3])
+  centre = geometry.invert_rigid(c2w) @ np.append(CRATE.box()[:3], 1.0)
+  u, v = k[0, 0] * centre[0] / centre[2] + k[0, 2], k[1, 1] * centre[1] / centre[2] + k[1, 2]
+  assert centre[2] > 0 and abs(u - k[0, 2]) < 1e-6 and abs(v - k[1, 2]) < 1e-6  # the centre at the image centre
+  assert float(M.rotation_error_deg(c2w, start)) > 90
 
 
 def test_nbv_sees_the_target_on_generated_data(evaluated):
