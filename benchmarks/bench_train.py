@@ -38,8 +38,9 @@ def speed(steps: int) -> dict:
   for name, size in (("tiny", "tiny"), ("bench", "bench")):
     config = get_config("tiny")
     config.model.size = size
-    if size == "bench":
-      config.model.iperceive = dict(fusion_layers=(0, 1, 3, 4), vlm_layers=(8, 35))
+    if size == "bench":  # bench_vggt's SMALL geometry; the tiny data's stored KV has VLM layers 8 and 35
+      config.model.geometry = {}
+      config.model.iperceive = dict(fusion_layers=(0, 3), vlm_layers=(8, 35))
     T.ensure_builtin_data(config)
     run = T.build(config, "/tmp/bench_train")
     with make_loader(dict(config.data), "train", seed=0) as loader:
