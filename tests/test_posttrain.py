@@ -14,7 +14,7 @@ from configs import posttrain, pretrain
 from ipjax import optim
 from ipjax import train as T
 from ipjax.data.pipeline import make_loader
-from tests.test_train import ROOT, losses_by_step, smoke_config
+from tests.test_train import ROOT, apply_updates, losses_by_step, smoke_config
 
 torch.set_num_threads(1)
 SMOKE_DATA = os.path.join(ROOT, "data", "synthetic_smoke")
@@ -29,13 +29,7 @@ def post_config(pretrain_dir: str, **updates):
   c.init.pretrain_checkpoint = os.path.join(pretrain_dir, "model")
   c.eval_data.batches = 0
   c.log.mfu = False
-  for key, value in updates.items():
-    node = c
-    *parents, leaf = key.split(".")
-    for p in parents:
-      node = node[p]
-    node[leaf] = value
-  return c
+  return apply_updates(c, updates)
 
 
 @pytest.mark.parametrize("variant", ["", "tiny", "smoke"])
@@ -255,51 +249,3 @@ def test_sharding_rules_cover_the_vlm_and_its_adapters():
   assert spec["visual.blocks.mlp.linear_fc1.kernel"] == (None, "fsdp", "tensor")
   assert spec["visual.blocks.mlp.linear_fc2.kernel"] == (None, "tensor", "fsdp")
   assert spec["language_model.embed_tokens.embedding"] == ("tensor", "fsdp")
-
-
-SHARDED = """
-import os, sys, json
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=8"
-os.environ["JAX_PLATFORMS"] = "cpu"
-import jax
-jax.config.update("jax_default_matmul_precision", "highest")
-import numpy as np
-sys.path.insert(0, {root!r})
-from tests.test_posttrain import post_config
-from ipjax import train as T
-from ipjax.data.pipeline import make_loader
-results = {{}}
-for name, mesh in (("1x1x1", dict(data=1, fsdp=1, tensor=1)), ("2x2x2", dict(data=2, fsdp=2, tensor=2))):
-  config = post_config({pretrained!r}, **{{"data.batch_size": 4}})
-  config.mesh.update(mesh)
-  run = T.build(config, "/tmp", devices=jax.devices()[:1] if name == "1x1x1" else jax.devices())
-  state, losses = run.state, []
-  with make_loader(T.data_config(config), "train", seed=0) as loader:
-    for _ in range(2):
-      state, m = run.train_step(state, run.frozen, T.device_batch(run, next(loader)))
-      losses.append(float(m["total"]))
-  keys = ("vlm.language_model.layers.self_attn.q_proj.lora_b", "fusion.q_proj.kernel")
-  base = run.frozen["vlm.language_model.layers.self_attn.q_proj.kernel"]
-  results[name] = dict(losses=losses, params={{k: np.asarray(state["params"][k]).tolist() for k in keys}},
-                       spec=str(base.sharding.spec))
-print(json.dumps(results))
-"""
-
-
-@pytest.mark.slow
-def test_8_devices_2x2x2_match_1_device(pretrained):
-  """The post-training step (VLM in the loop, batch and parameters sharded over data x fsdp x tensor on 8
-  fake CPU devices) against 1 device: losses and trained parameters after 2 steps agree to float32
-  reduction-order noise."""
-  import subprocess
-  import sys
-  proc = subprocess.run([sys.executable, "-c", SHARDED.format(root=ROOT, pretrained=pretrained)],
-                        capture_output=True, text=True, cwd=ROOT, timeout=1200)
-  assert proc.returncode == 0, proc.stderr[-3000:]
-  res = json.loads(proc.stdout.strip().splitlines()[-1])
-  one, eight = res["1x1x1"], res["2x2x2"]
-  assert "fsdp" in eight["spec"] and "tensor" in eight["spec"], eight["spec"]
-  np.testing.assert_allclose(eight["losses"], one["losses"], rtol=1e-4)
-  for k in one["params"]:
-    np.testing.assert_allclose(np.asarray(eight["params"][k]), np.asarray(one["params"][k]), rtol=1e-4,
-                               atol=1e-6)

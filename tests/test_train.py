@@ -2,9 +2,6 @@
 
 import json
 import os
-import subprocess
-import sys
-import textwrap
 
 import jax
 import numpy as np
@@ -13,8 +10,20 @@ import pytest
 from configs.common import FREEZE_DINO
 from configs.pretrain import get_config
 from ipjax import train as T
+from tests.sharded_utils import assert_8_devices_match_1
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def apply_updates(c, updates: dict):
+  """Sets dotted config fields, e.g. {"data.batch_size": 4}; returns the config."""
+  for key, value in updates.items():
+    node = c
+    *parents, leaf = key.split(".")
+    for p in parents:
+      node = node[p]
+    node[leaf] = value
+  return c
 
 
 def smoke_config(**updates):
@@ -24,13 +33,7 @@ def smoke_config(**updates):
   c.data.sources = [dict(path=c.synthetic.dir, weight=1.0, kv=c.synthetic.dir + "_kv")]
   c.eval_data.batches = 0  # no evaluation compile in these tests (tests/test_train_cli.py covers it)
   c.log.mfu = False
-  for key, value in updates.items():
-    node = c
-    *parents, leaf = key.split(".")
-    for p in parents:
-      node = node[p]
-    node[leaf] = value
-  return c
+  return apply_updates(c, updates)
 
 
 def losses_by_step(workdir):
@@ -107,48 +110,11 @@ def test_frozen_parameters_do_not_move_and_have_no_optimizer_state(tmp_path):
   assert "fusion.q_proj.kernel" in moved and "aggregator.frame_blocks.attn.qkv.kernel" in moved
 
 
-SHARDED = textwrap.dedent("""
-    import os, sys, json
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=8"
-    os.environ["JAX_PLATFORMS"] = "cpu"
-    import jax
-    jax.config.update("jax_default_matmul_precision", "highest")
-    import numpy as np
-    sys.path.insert(0, {root!r})
-    from tests.test_train import smoke_config
-    from ipjax import train as T
-    from ipjax.data.pipeline import make_loader
-    results = {{}}
-    for name, mesh in (("1x1x1", dict(data=1, fsdp=1, tensor=1)), ("2x2x2", dict(data=2, fsdp=2, tensor=2))):
-      config = smoke_config(**{{"data.batch_size": 4}})
-      config.mesh.update(mesh)
-      devices = jax.devices()[:1] if name == "1x1x1" else jax.devices()
-      run = T.build(config, "/tmp", devices=devices)
-      state, losses = run.state, []
-      with make_loader(dict(config.data), "train", seed=0) as loader:
-        for _ in range(3):
-          state, m = run.train_step(state, run.frozen, T.device_batch(run, next(loader)))
-          losses.append(float(m["total"]))
-      spec = str(run.state_shardings["params"]["aggregator.frame_blocks.mlp.fc1.kernel"].spec)
-      results[name] = dict(losses=losses, spec=spec,
-                           params={{k: np.asarray(v).tolist() for k, v in state["params"].items()
-                                   if k in ("fusion.q_proj.kernel", "aggregator.frame_blocks.mlp.fc1.kernel",
-                                            "camera_head.pose_branch.fc2.bias")}})
-    print(json.dumps(results))
-""")
-
-
 @pytest.mark.slow
 def test_8_devices_2x2x2_match_1_device():
   """data x fsdp x tensor = 2 x 2 x 2 on 8 fake CPU devices against 1 device: losses and parameters after
   3 steps agree to float32 reduction-order noise (rtol 1e-4)."""
   T.ensure_builtin_data(smoke_config())
-  proc = subprocess.run([sys.executable, "-c", SHARDED.format(root=ROOT)], capture_output=True, text=True,
-                        cwd=ROOT, timeout=900)
-  assert proc.returncode == 0, proc.stderr[-3000:]
-  res = json.loads(proc.stdout.strip().splitlines()[-1])
-  one, eight = res["1x1x1"], res["2x2x2"]
-  assert "tensor" in eight["spec"] and "fsdp" in eight["spec"], eight["spec"]
-  np.testing.assert_allclose(eight["losses"], one["losses"], rtol=1e-4)
-  for k in one["params"]:
-    np.testing.assert_allclose(np.asarray(eight["params"][k]), np.asarray(one["params"][k]), rtol=1e-4, atol=1e-6)
+  assert_8_devices_match_1("from tests.test_train import smoke_config", 'smoke_config(**{"data.batch_size": 4})',
+                           3, ("fusion.q_proj.kernel", "aggregator.frame_blocks.mlp.fc1.kernel",
+                               "camera_head.pose_branch.fc2.bias"), "aggregator.frame_blocks.mlp.fc1.kernel")
