@@ -79,22 +79,20 @@ PARAM_AXES: tuple[tuple[str, tuple[str, ...]], ...] = (
     (r"attn\.qkv\.kernel$", ("embed", "qkv")),
     (r"attn\.qkv\.bias$", ("qkv",)),
     (r"attn\.proj\.kernel$", ("heads", "embed")),
-    (r"mlp\.fc1\.kernel$", ("embed", "mlp")),
-    (r"mlp\.fc1\.bias$", ("mlp",)),
-    (r"mlp\.fc2\.kernel$", ("mlp", "embed")),
+    (r"mlp\.(linear_)?fc1\.kernel$", ("embed", "mlp")),  # linear_: Qwen3-VL's vision MLPs
+    (r"mlp\.(linear_)?fc1\.bias$", ("mlp",)),
+    (r"mlp\.(linear_)?fc2\.kernel$", ("mlp", "embed")),
     (r"fusion\.q_proj\.kernel$", ("embed", "qkv")),
     (r"fusion\.proj\.kernel$", ("heads", "embed")),
     (r"poseLN_modulation\.linear\.kernel$", ("embed", "mlp")),
     (r"pose_branch\.fc1\.kernel$", ("embed", "mlp")),
-    (r"(q|k|v|o)_proj\.kernel$", ("embed", "heads")),
+    (r"(q|k|v)_proj\.kernel$", ("embed", "heads")),
+    (r"o_proj\.kernel$", ("heads", "embed")),  # [heads x head_dim, width], as its LoRA A below
     (r"(gate|up)_proj\.kernel$", ("embed", "mlp")),
     (r"down_proj\.kernel$", ("mlp", "embed")),
     # Qwen3-VL (post-training: the VLM under "vlm."): the decoder's q/k/v/o and SwiGLU match the rules
-    # above, the vision tower's qkv/proj those of the ViT; its MLPs and the LoRA adapters (A: in x rank,
+    # above, the vision tower's qkv/proj/MLPs those of the ViT; the LoRA adapters (A: in x rank,
     # B: rank x out; the rank is tiny and stays whole) are here.
-    (r"mlp\.linear_fc1\.kernel$", ("embed", "mlp")),
-    (r"mlp\.linear_fc1\.bias$", ("mlp",)),
-    (r"mlp\.linear_fc2\.kernel$", ("mlp", "embed")),
     (r"(q|k|v)_proj\.lora_a$", ("embed", "lora_rank")),
     (r"(q|k|v)_proj\.lora_b$", ("lora_rank", "heads")),
     (r"o_proj\.lora_a$", ("heads", "lora_rank")),
