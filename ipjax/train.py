@@ -377,8 +377,8 @@ def load_vlm_params(config, vlm_abstract, vlm_module: ModuleDef, param_sh: dict)
     try:
       base = {dotted(k): v for k, v in load_params(config.vlm.checkpoint, abstract).items()}
     except Exception as e:  # noqa: BLE001 -- Orbax raises many types for a missing or mismatched checkpoint
-      raise TrainingError(f"vlm.checkpoint {config.vlm.checkpoint}: cannot restore the VLM weights "
-                          f"({type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''})") from None
+      raise _restore_error(f"vlm.checkpoint {config.vlm.checkpoint}: cannot restore the VLM weights",
+                           e) from None
   else:
     from convert.mapping import ConversionError
     from convert.qwen3vl import import_hf
@@ -405,28 +405,36 @@ def init_from_pretrain_checkpoint(params: dict, shardings: dict, path: str,
   """Every I-Perceive parameter from a pre-training run's exported `model/` directory (Orbax parameters +
   model_config.json, as `export_model` writes it), into its sharding; the saved model config must equal
   this run's."""
+  from convert.iperceive import CONFIG_FILE, read_checkpoint_config
   from ipjax.model.config import to_dict
   from ipjax.params import undotted
-  cfg_file = os.path.join(path, "model_config.json")
-  if not os.path.isfile(cfg_file):
-    raise TrainingError(f"init.pretrain_checkpoint {path}: no model_config.json there (give the model/ "
+  if not os.path.isfile(os.path.join(path, CONFIG_FILE)):
+    raise TrainingError(f"init.pretrain_checkpoint {path}: no {CONFIG_FILE} there (give the model/ "
                         f"directory a pre-training run exports)")
-  with open(cfg_file) as f:
-    saved = json.load(f)
-  diff = _config_diff(saved, json.loads(json.dumps(to_dict(model_cfg))))
+  try:
+    saved = read_checkpoint_config(path)
+  except (ValueError, TypeError) as e:
+    raise TrainingError(f"init.pretrain_checkpoint {path}: unreadable model config ({e})") from None
+  as_json = lambda cfg: json.loads(json.dumps(to_dict(cfg)))  # noqa: E731 -- tuples -> lists, as stored
+  diff = _config_diff(as_json(saved), as_json(model_cfg))
   if diff:
     raise TrainingError(f"init.pretrain_checkpoint {path}: its model differs from this config's: "
                         + "; ".join(diff[:5]))
-  geo = {k: v for k, v in params.items() if not k.startswith(VLM_PREFIX)}
+  geo, _ = split_vlm(params)
   abstract = {undotted(k): jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=shardings[k])
               for k, v in geo.items()}
   try:
     restored = load_params(path, abstract)
   except Exception as e:  # noqa: BLE001 -- Orbax raises many types for a missing or damaged checkpoint
-    raise TrainingError(f"init.pretrain_checkpoint {path}: cannot restore the parameters "
-                        f"({type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''})") from None
+    raise _restore_error(f"init.pretrain_checkpoint {path}: cannot restore the parameters", e) from None
   print(f"initialised from pre-training checkpoint {path}: {len(restored)} tensors", flush=True)
   return {**params, **{dotted(k): v for k, v in restored.items()}}
+
+
+def _restore_error(what: str, e: Exception) -> TrainingError:
+  """One line for a failed Orbax restore: what failed, and the first line of Orbax's message."""
+  first = str(e).splitlines()[0][:200] if str(e) else ""
+  return TrainingError(f"{what} ({type(e).__name__}: {first})")
 
 
 def _config_diff(have, want, prefix: str = "") -> list[str]:
