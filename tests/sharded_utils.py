@@ -1,5 +1,5 @@
 """A few train steps on 1 device and on data x fsdp x tensor = 2 x 2 x 2 of 8 fake CPU devices, run in a
-fresh process (the device count is fixed when jax starts), for the sharding tests of pre- and post-training."""
+fresh process (the device count is fixed when jax starts)."""
 
 from __future__ import annotations
 
@@ -34,8 +34,7 @@ for name, mesh in (("1x1x1", dict(data=1, fsdp=1, tensor=1)), ("2x2x2", dict(dat
       state, m = run.train_step(state, run.frozen, T.device_batch(run, next(loader)))
       losses.append(float(m["total"]))
   k = {spec_key!r}
-  spec = run.state_shardings["params"][k].spec if k in run.state_shardings["params"] else run.frozen[k].sharding.spec
-  results[name] = dict(losses=losses, spec=str(spec),
+  results[name] = dict(losses=losses, spec=str(run.state_shardings["params"][k].spec),
                        params={{k: np.asarray(state["params"][k]).tolist() for k in {keys!r}}})
 print(json.dumps(results))
 """
@@ -44,10 +43,12 @@ print(json.dumps(results))
 def assert_8_devices_match_1(imports: str, config: str, steps: int, keys: tuple[str, ...], spec_key: str,
                              timeout: int = 1200) -> None:
   """`config` (a Python expression after `imports`) trained `steps` steps on both meshes: the losses and the
-  parameters `keys` agree to float32 reduction-order noise (rtol 1e-4), and `spec_key` is really split
-  over fsdp and tensor on 8 devices."""
-  script = SCRIPT.format(root=ROOT, imports=imports, config=config, steps=steps, keys=tuple(keys), spec_key=spec_key)
-  proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT, timeout=timeout)
+  parameters `keys` agree to float32 reduction-order noise (rtol 1e-4), and the trainable parameter
+  `spec_key` is really split over fsdp and tensor on 8 devices."""
+  script = SCRIPT.format(root=ROOT, imports=imports, config=config, steps=steps, keys=tuple(keys),
+                         spec_key=spec_key)
+  proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT,
+                        timeout=timeout)
   assert proc.returncode == 0, proc.stderr[-3000:]
   res = json.loads(proc.stdout.strip().splitlines()[-1])
   one, eight = res["1x1x1"], res["2x2x2"]

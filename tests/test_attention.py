@@ -1,4 +1,4 @@
-"""The attention implementations against a float64 numpy reference: outputs and gradients, with padded keys."""
+"""The attention implementations against a float64 numpy reference: outputs and gradients, padded keys."""
 
 import jax
 import jax.numpy as jnp
@@ -42,7 +42,8 @@ def test_chunked_gradients_equal_head_major(qkv, monkeypatch):
   w = jnp.asarray(np.random.default_rng(1).normal(size=(2, 37, 3, 8)).astype(np.float32))
 
   def loss(impl):
-    return lambda q, k, v: jnp.sum(w * A.dot_product_attention(q, k, v, key_mask=key_mask, implementation=impl))
+    return lambda q, k, v: jnp.sum(w * A.dot_product_attention(q, k, v, key_mask=key_mask,
+                                                               implementation=impl))
 
   want = jax.grad(loss("head_major"), argnums=(0, 1, 2))(q, k, v)
   got = jax.grad(loss("chunked"), argnums=(0, 1, 2))(q, k, v)
