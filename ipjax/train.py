@@ -172,12 +172,16 @@ def loss_targets(batch: dict) -> dict:
 
 
 def pose_errors(pred_pose_enc: jax.Array, batch: dict) -> dict:
-  """Target-frame translation error (normalised units) and geodesic rotation error (degrees)."""
+  """Target-frame translation error (normalised units) and geodesic rotation error (degrees), and the
+  same errors of the start pose (identity: the camera does not move), the floor a model must beat."""
   hw = batch["depth"].shape[-2:]
   pred_e, _ = geometry.pose_encoding_to_extri_intri(pred_pose_enc, hw)
   gt_e = batch["extrinsics"][:, -1]
+  start_e = jnp.broadcast_to(jnp.eye(4, dtype=gt_e.dtype)[:3], gt_e.shape)
   return {"target_t_err": geometry.translation_distance(pred_e, gt_e).mean(),
-          "target_r_err_deg": geometry.rotation_angle_deg(pred_e[..., :3, :3], gt_e[..., :3, :3]).mean()}
+          "target_r_err_deg": geometry.rotation_angle_deg(pred_e[..., :3, :3], gt_e[..., :3, :3]).mean(),
+          "start_t_err": geometry.translation_distance(start_e, gt_e).mean(),
+          "start_r_err_deg": geometry.rotation_angle_deg(start_e[..., :3, :3], gt_e[..., :3, :3]).mean()}
 
 
 # ============================================================================ the run

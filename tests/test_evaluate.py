@@ -83,7 +83,7 @@ def test_model_rows_are_the_predictors_world_poses(evaluated, dirs):
 
 def test_model_errors_agree_with_the_trainers_on_loader_batches(evaluated, dirs):
   """Independent path: the training loader, the trainer's adapter and its own pose errors (normalised
-  units, times the batch scale) give the evaluator's e_t and e_r."""
+  units, times the batch scale) give the evaluator's e_t and e_r, for the model and the start pose."""
   import jax
 
   from ipjax.data.pipeline import device_batch, make_loader
@@ -96,6 +96,7 @@ def test_model_errors_agree_with_the_trainers_on_loader_batches(evaluated, dirs)
              load_kv=True, max_image_tokens=4, max_text_tokens=128, augment=False, shuffle=False,
              repeat=False, num_workers=0)
   by_id = {r["sample_id"]: r for r in rows["model"]}
+  by_start_id = {r["sample_id"]: r for r in rows["start"]}
   with make_loader(cfg, "test") as loader:
     for batch in loader:
       b = device_batch(batch)
@@ -104,6 +105,9 @@ def test_model_errors_agree_with_the_trainers_on_loader_batches(evaluated, dirs)
       assert r["e_r"] == pytest.approx(float(e["target_r_err_deg"]), abs=1e-3)
       metres = float(e["target_t_err"]) * float(batch["scale"][0])
       assert r["e_t"] == pytest.approx(metres, rel=1e-4, abs=1e-5)
+      start = by_start_id[str(batch["sample_id"][0])]  # the trainer's start-pose reference
+      assert start["e_r"] == pytest.approx(float(e["start_r_err_deg"]), abs=1e-3)
+      assert start["e_t"] == pytest.approx(float(e["start_t_err"]) * float(batch["scale"][0]), rel=1e-4, abs=1e-5)
 
 
 def test_outputs_table_and_plots(evaluated, dirs, capsys):
