@@ -191,7 +191,8 @@ def test_image_kv_does_not_depend_on_the_instruction(vlm):
   c = hf_kv.extract_kv(vlm, [(np.stack([frames(9, 1)[0], fr[1]]), INS_A)], LAYERS, storage_bf16=False)[0]
   assert np.abs(c.image_k[:, 1] - a.image_k[:, 1]).max() > 1e-3
   first_only = hf_kv.extract_kv(vlm, [(fr[:1], INS_B)], LAYERS, storage_bf16=False)[0]
-  np.testing.assert_allclose(a.image_k[:, 0], first_only.image_k[:, 0], rtol=0, atol=1e-6)
+  # Causal: frame 0 never sees frame 1; equal up to float32 rounding of the longer sequence's matmuls.
+  np.testing.assert_allclose(a.image_k[:, 0], first_only.image_k[:, 0], rtol=0, atol=5e-6)
 
 
 def test_batched_forward_equals_one_at_a_time(vlm):

@@ -40,8 +40,8 @@ def test_norm_weights_are_not_ones():
   assert float((w.detach() - 1).abs().max()) > 0.05
 
 
-def test_tokenizer_is_byte_level_with_qwen_special_tokens(tiny_dir):
-  tok = hf_kv.load_processor(tiny_dir).tokenizer
+def test_byte_level_tokenizer_has_one_token_per_byte_and_qwen_special_tokens():
+  tok = tiny.byte_level_tokenizer()
   text = 'look at the red chair {"point":[412,230]} é 中 🙂'
   ids = tok(text).input_ids
   assert ids == list(text.encode("utf-8"))  # one token per byte, id = byte value
@@ -55,11 +55,38 @@ def test_tokenizer_is_byte_level_with_qwen_special_tokens(tiny_dir):
   assert tok.eos_token == "<|im_end|>" and tok.pad_token == "<|endoftext|>"
 
 
+def test_folder_tokenizer_makes_each_dataset_word_one_token(tiny_dir):
+  from ipjax.data.instructions import phrasing_corpus
+  tok = hf_kv.load_processor(tiny_dir).tokenizer
+  split = tok.backend_tokenizer.pre_tokenizer.pre_tokenize_str  # Qwen's regex: words, "-up", digits
+  for line in phrasing_corpus()[::97]:  # every template, every category and colour among them
+    assert len(tok(line).input_ids) == len(split(line)), line
+  assert tok.convert_ids_to_tokens(tok(" red chair").input_ids) == ["Ġred", "Ġchair"]
+  # The bytes keep ids 0-255, so any text still tokenises and round-trips.
+  text = '{"text":"look at the zebra","point":[412.5,230]} é 中 🙂'
+  ids = tok(text).input_ids
+  assert tok.decode(ids) == text and tok("q").input_ids == [ord("q")]
+  n = len(tok) - len(tiny.SPECIAL_TOKENS)
+  want = {t: n + i for i, t in enumerate(tiny.SPECIAL_TOKENS)}
+  assert {t: tok.convert_tokens_to_ids(t) for t in tiny.SPECIAL_TOKENS} == want
+  ids = tok("<|vision_start|><|image_pad|><|vision_end|> chair<|im_end|>").input_ids
+  assert ids == [want["<|vision_start|>"], want["<|image_pad|>"], want["<|vision_end|>"],
+                 tok.convert_tokens_to_ids("Ġchair"), want["<|im_end|>"]]
+  assert tok.eos_token == "<|im_end|>" and tok.pad_token == "<|endoftext|>"
+
+
 def test_config_token_ids_follow_the_tokenizer(tiny_dir):
   vlm = hf_kv.load_vlm(tiny_dir, dtype="fp32")
   cfg = vlm.model.config
-  assert (cfg.image_token_id, cfg.vision_start_token_id, cfg.vision_end_token_id) == (268, 265, 266)
-  assert vlm.ids == hf_kv.SpecialIds(image_pad=268, vision_start=265, vision_end=266, im_end=258)
+  tok = hf_kv.load_processor(tiny_dir).tokenizer
+  ids = {t: tok.convert_tokens_to_ids(t) for t in ("<|image_pad|>", "<|vision_start|>", "<|vision_end|>",
+                                                   "<|im_end|>")}
+  assert ids["<|image_pad|>"] > 255  # not the bytes' ids, nor the real tokenizer's
+  assert (cfg.image_token_id, cfg.vision_start_token_id, cfg.vision_end_token_id) == (
+      ids["<|image_pad|>"], ids["<|vision_start|>"], ids["<|vision_end|>"])
+  assert vlm.ids == hf_kv.SpecialIds(image_pad=ids["<|image_pad|>"], vision_start=ids["<|vision_start|>"],
+                                     vision_end=ids["<|vision_end|>"], im_end=ids["<|im_end|>"])
+  assert cfg.text_config.vocab_size >= len(tok)
   assert cfg.text_config.rope_parameters["mrope_section"] == [6, 5, 5]
 
 

@@ -50,6 +50,7 @@ class ViewTemplate:
     return self.categories is None or obj.category in self.categories
 
 
+RELATIONS = ("next to", "near", "beside", "close to", "by")  # "by" only for a window or a door
 ON_WALL = ("door", "window")  # flush with a wall: seen only from the room side
 TEMPLATES: tuple[ViewTemplate, ...] = (
     ViewTemplate("look_at", "object", (
@@ -171,7 +172,7 @@ def landmark_relation(target: SceneObject, scene: Scene, rng: np.random.Generato
     return None
   marks.sort(key=lambda m: m[0])
   d, mark = marks[int(rng.integers(min(2, len(marks))))]
-  words = ["next to", "near", "beside", "close to"] + (["by"] if mark.category in ("window", "door") else [])
+  words = list(RELATIONS[:-1]) + (["by"] if mark.category in ("window", "door") else [])
   return f"{words[int(rng.integers(len(words)))]} the {base_words(mark)}", mark.instance_id
 
 
@@ -187,3 +188,25 @@ def compose(template: ViewTemplate, phrase: str, rng: np.random.Generator) -> st
 def is_egocentric(text: str) -> bool:
   words = " " + text.lower().replace(",", " ").replace(".", " ") + " "
   return any(f" {w} " in words for w in EGOCENTRIC)
+
+
+def phrasing_corpus() -> list[str]:
+  """Every word the generator writes, in the templates' sentences: what a tokenizer for the built-in
+  dataset learns its vocabulary from (`ipjax.vlm.tiny.word_tokenizer`).
+
+  Each template sentence with each category named by each colour (and shape), lower- and upper-case
+  first letter as `compose` writes them, plus the landmark relations ("on the ...", "next to the ...").
+  """
+  from ipjax.data.scenegen import COLOURS, FREE_CATEGORIES, WALL_CATEGORIES
+  categories = (*WALL_CATEGORIES, *FREE_CATEGORIES, "vase", "door", "window")
+  nouns = [f"{c} {k}" for c in COLOURS for k in categories]
+  nouns += [f"{s} {c} table" for s in ("round", "rectangular") for c in COLOURS]
+  nouns += [f"plant in the {c} pot" for c in COLOURS] + ["potted plant", "window", *categories]
+  nouns += [f"{n} {r} the {m}" for n in ("vase", "chair") for r in (*RELATIONS, "on") for m in nouns[:24]]
+  out = []
+  for t in TEMPLATES:
+    for i, text in enumerate(t.texts):
+      for n in nouns[i::len(t.texts)]:
+        line = text.format(obj=n)
+        out += [line, line[0].upper() + line[1:]]
+  return out

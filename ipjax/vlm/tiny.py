@@ -2,20 +2,24 @@
 
 `python -m ipjax.vlm.tiny OUT` writes a tiny random Qwen3-VL to the folder OUT with `save_pretrained`:
 config.json + model.safetensors (36 decoder layers, so the real fusion layer indices 8, 15, 23, 35
-work, at widths small enough for CPU tests), a byte-level tokenizer with Qwen's special tokens
+work, at widths small enough for CPU tests), a byte-level BPE tokenizer with Qwen's special tokens
 (tokenizer.json, tokenizer_config.json) and the released Qwen3-VL image-processor settings
 (preprocessor_config.json). `ipjax.vlm.hf_kv.load_vlm(OUT)` loads it exactly as it loads a real
 Qwen3-VL folder. Nothing is downloaded.
 
-The tokenizer: every UTF-8 byte is one token (ids 0-255, GPT-2 byte-to-unicode alphabet, no merges),
-followed by Qwen's 14 special tokens in Qwen's order (ids 256-269, e.g. <|im_start|> 257,
-<|vision_start|> 265, <|image_pad|> 268). The ids differ from the real tokenizer's (151643+), so code
-must read token ids from the tokenizer/config, never hard-code them; the tiny model checks that.
+The tokenizer (`word_tokenizer`): ids 0-255 are the UTF-8 bytes (GPT-2 byte-to-unicode alphabet), then
+BPE merges learnt from the built-in dataset's phrasing, so each of its words is one token as in Qwen's
+real vocabulary, then Qwen's 14 special tokens in Qwen's order (e.g. <|im_start|>, <|vision_start|>,
+<|image_pad|>). `byte_level_tokenizer()` alone has no merges (special tokens at 256-269). The ids
+differ from the real tokenizer's (151643+), so code must read token ids from the tokenizer/config,
+never hard-code them; the tiny model checks that.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
+import json
 import os
 import sys
 
@@ -40,19 +44,59 @@ QWEN3VL_IMAGE_PROCESSOR = dict(
 )
 
 
-def byte_level_tokenizer() -> Qwen2Tokenizer:
-  """A Qwen2Tokenizer over raw bytes plus Qwen's special tokens (module docstring)."""
+def byte_level_tokenizer(vocab: dict[str, int] | None = None, merges: list | None = None) -> Qwen2Tokenizer:
+  """A Qwen2Tokenizer over raw bytes (plus `merges`, if given) and Qwen's special tokens (module docstring).
+
+  vocab/merges: a byte-level BPE (GPT-2 alphabet) whose first 256 ids are the bytes; None: bytes only.
+  """
   b2u = bytes_to_unicode()
-  vocab = {b2u[b]: b for b in range(256)}
-  # The constructor registers <|endoftext|> (unk/pad) first, so it gets id 256 as in Qwen's order.
-  tok = Qwen2Tokenizer(vocab=vocab, merges=[], unk_token="<|endoftext|>", eos_token="<|endoftext|>",
+  vocab = vocab or {b2u[b]: b for b in range(256)}
+  # The constructor registers <|endoftext|> (unk/pad) first, so it follows the vocabulary as in Qwen's order.
+  tok = Qwen2Tokenizer(vocab=vocab, merges=merges or [], unk_token="<|endoftext|>", eos_token="<|endoftext|>",
                        pad_token="<|endoftext|>")
   tok.add_tokens([AddedToken(t, special=True, normalized=False) for t in SPECIAL_TOKENS], special_tokens=True)
   tok.eos_token = "<|im_end|>"  # the Instruct model's eos
   ids = tok.convert_tokens_to_ids(list(SPECIAL_TOKENS))
-  if ids != list(range(256, 256 + len(SPECIAL_TOKENS))):
+  if ids != list(range(len(vocab), len(vocab) + len(SPECIAL_TOKENS))):
     raise RuntimeError(f"special token ids came out as {ids}; the tokenizers library changed its order")
   return tok
+
+
+def word_tokenizer(corpus: list[str] | None = None) -> Qwen2Tokenizer:
+  """The byte-level tokenizer plus BPE merges learnt from `corpus` (default: every phrasing of the built-in
+  dataset, `ipjax.data.instructions.phrasing_corpus`), until every word in it is one token.
+
+  Qwen's own BPE makes common English words single tokens; with bytes only, a random model's keys and
+  values spread each word over its letters, and a model fusing them must first learn to spell (the tiny
+  pre-training recipe could not: its grounding losses stayed at their priors). Text outside the corpus
+  still tokenises, down to bytes. Same pre-tokenizer (Qwen's split regex + byte-level) as the real one.
+  """
+  from tokenizers import trainers
+  if corpus is None:
+    return _default_word_tokenizer()
+  backend = byte_level_tokenizer().backend_tokenizer
+  b2u = bytes_to_unicode()
+  # The byte alphabet comes first, in byte order, so ids 0-255 stay the bytes whatever the corpus.
+  trainer = trainers.BpeTrainer(vocab_size=1 << 16, min_frequency=1, show_progress=False,
+                                initial_alphabet=[b2u[b] for b in range(256)], special_tokens=[])
+  backend.train_from_iterator(corpus, trainer)
+  model = json.loads(backend.to_str())["model"]
+  learnt = sorted(model["vocab"].items(), key=lambda kv: kv[1])
+  vocab = {b2u[b]: b for b in range(256)}
+  for piece, _ in learnt:
+    vocab.setdefault(piece, len(vocab))
+  merges = [tuple(m.split(" ")) if isinstance(m, str) else tuple(m) for m in model["merges"]]
+  return byte_level_tokenizer(vocab, merges)
+
+
+@functools.lru_cache(maxsize=1)
+def _default_word_tokenizer() -> Qwen2Tokenizer:
+  from ipjax.data.instructions import phrasing_corpus
+  corpus = phrasing_corpus()
+  # As the VLM reads them: the sample's instruction JSON (ipjax.data.schema), with and without a point.
+  corpus += [json.dumps({"text": t, "point": [0.5, 0.5]}, separators=(",", ":")) for t in corpus[:64]]
+  corpus += [json.dumps({"text": t}, separators=(",", ":")) for t in corpus[:64]]
+  return word_tokenizer(corpus)
 
 
 def image_processor() -> Qwen2VLImageProcessorPil:
@@ -72,7 +116,7 @@ def tiny_config(tok=None) -> Qwen3VLConfig:
   mrope_section [6, 5, 5] keeps Qwen3-VL's interleaved T/H/W layout (head_dim = 2 * sum(sections)).
   ~2 M parameters; one forward of two small frames takes ~0.1 s on one CPU core.
   """
-  tok = tok or byte_level_tokenizer()
+  tok = tok or word_tokenizer()
   vocab = -(-len(tok) // 16) * 16
   text = dict(
     vocab_size=vocab, hidden_size=64, intermediate_size=128, num_hidden_layers=36, num_attention_heads=4,
@@ -134,7 +178,7 @@ def random_model(config: Qwen3VLConfig, seed: int = 0, dtype: torch.dtype = torc
 def write_tiny(out: str, seed: int = 0) -> str:
   """Builds the tiny random Qwen3-VL and saves model, tokenizer and image processor to `out`."""
   os.makedirs(out, exist_ok=True)
-  tok = byte_level_tokenizer()
+  tok = word_tokenizer()
   model = random_model(tiny_config(tok), seed=seed)
   model.save_pretrained(out)
   tok.save_pretrained(out)
