@@ -4,7 +4,8 @@
         --data data/synthetic_tiny --split test --baseline start --baseline nbv --out eval/tiny
 
 Methods: the model (`--checkpoint`, with precomputed KV from `--kv` or the VLM on the fly from `--vlm`)
-and any baselines (`--baseline start|nbv`, `ipjax.baselines`). Cases are grouped by scene, so each
+and any baselines (`--baseline start|nbv|face`, `ipjax.baselines`); `--other-instruction` adds the model
+given another case's instruction, a control for how much it uses the language. Cases are grouped by scene, so each
 scene's occupancy grid, surface voxels and distance transform are built once (`metrics.SceneGrid`);
 per case every method predicts one camera-to-world pose in the world frame (the model's normalised
 output times the loader's `scale`, composed with the start camera), the predicted view is rendered
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import json
 import math
 import os
@@ -74,14 +76,47 @@ class ModelMethod:
                       "the fly)")
     self.includes_vlm = self.kv is None and predictor.needs_kv
 
-  def __call__(self, case: Case) -> tuple[np.ndarray, dict]:
+  def __call__(self, case: Case, instruction_of=None) -> tuple[np.ndarray, dict]:
+    """The model's pose for the case; `instruction_of` (a Sample): with that sample's instruction instead
+    (precomputed KV: its instruction keys and values as stored; --vlm: its text encoded now)."""
     s = case.sample
     kvs = [self.kv.get(s.sample_id)] if self.kv is not None else None
+    if instruction_of is not None:
+      s = dataclasses.replace(s, instruction=instruction_of.instruction)
+      if kvs is not None:
+        donor = self.kv.get(instruction_of.sample_id)
+        kvs = [dataclasses.replace(kvs[0], text_k=donor.text_k, text_v=donor.text_v)]
     [p] = self.predictor.predict_samples([s], kvs=kvs, max_frames=self.max_frames)
     t = p["timings"]
     return p["cam_to_world"], {"time_s": t["vlm"] + t["geometric"], "vlm_s": t["vlm"],
                                "geometric_s": t["geometric"], "compile_s": t["compile"],
                                "fov_pred_deg": list(p["fov_deg"]), "scale": p["scale"]}
+
+
+class OtherInstruction:
+  """The model given another case's instruction, the case half the split away (so, as the split is
+  ordered by scene, almost always another scene's): a control for how much of the prediction comes from
+  the language. A model that grounds the instruction does worse here; one that ignores it does not."""
+
+  name = "model_other_instruction"
+
+  def __init__(self, model: ModelMethod, data_dir: str, split: str):
+    from ipjax.data import records
+    self.model, self.label = model, f"{model.label}, another case's instruction"
+    self.includes_vlm = model.includes_vlm
+    self.source = records.open_split(data_dir, split)
+    if len(self.source) < 2:
+      raise EvalError(f"--other-instruction needs 2 or more cases in split {split!r}")
+    self.index = {self.source.sample_id(i): i for i in range(len(self.source))}
+
+  def donor(self, sample_id: str):
+    n = len(self.source)
+    return self.source.get((self.index[sample_id] + n // 2) % n)
+
+  def __call__(self, case: Case) -> tuple[np.ndarray, dict]:
+    donor = self.donor(case.sample.sample_id)
+    c2w, info = self.model(case, instruction_of=donor)
+    return c2w, {**info, "instruction_of": donor.sample_id}
 
 
 # ================================================================================ scoring
@@ -319,6 +354,8 @@ def build_parser() -> argparse.ArgumentParser:
                  help="a baseline to evaluate too (repeatable)")
   p.add_argument("--out", required=True, help="output directory (runs may share it: the table gathers all)")
   p.add_argument("--name", default="I-Perceive (ipjax)", help="the model's label in the table")
+  p.add_argument("--other-instruction", action="store_true",
+                 help="also evaluate the model given another case's instruction (a language control)")
   p.add_argument("--limit", type=int, default=None, help="evaluate only the first N cases")
   p.add_argument("--max-frames", type=int, default=None,
                  help="observed frames given to the model, extra context frames subsampled evenly (default: "
@@ -343,8 +380,12 @@ def main(argv=None) -> int:
     if a.limit is not None and a.limit < 1:
       raise EvalError("--limit must be positive")
     methods: dict[str, Callable] = {}
+    if a.other_instruction and not a.checkpoint:
+      raise EvalError("--other-instruction needs --checkpoint")
     if a.checkpoint:
       methods["model"] = make_model_method(a)
+      if a.other_instruction:
+        methods[OtherInstruction.name] = OtherInstruction(methods["model"], a.data, a.split)
     for b in a.baseline:
       methods[b] = BASELINES[b]()
     summaries = run(methods, a.data, a.split, a.out, a.limit, a.plots, progress=not a.quiet)
@@ -359,8 +400,6 @@ def main(argv=None) -> int:
 
 
 def make_model_method(a: argparse.Namespace) -> ModelMethod:
-  import dataclasses
-
   from ipjax.data.schema import SampleError
   from ipjax.inference import CheckpointError, InputError, Predictor, load_model, load_vlm, read_settings
   try:

@@ -1,6 +1,7 @@
 """The evaluator and the baselines: plumbing checked with a ground-truth oracle and hand-computed
 start-pose errors, the box-aware NBV's choice by brute force, outputs and CLI errors."""
 
+import dataclasses
 import json
 import math
 import os
@@ -184,8 +185,38 @@ def test_nbv_sees_the_target_on_generated_data(evaluated):
     assert not r["in_collision"] and r["target_fraction"] > 0 and r["nbv_feasible"] > 0
 
 
+def test_other_instruction_control_swaps_in_the_instruction_half_the_split_away(evaluated, dirs, tmp_path):
+  from ipjax.data.kv_store import KVStore
+  _, _, rows = evaluated
+  model = evaluate.ModelMethod(H.shared_predictor(dirs["ckpt"], dirs["vlm"]), kv_dir=dirs["kv"])
+  control = evaluate.OtherInstruction(model, dirs["data"], "test")
+  src, store = records.open_split(dirs["data"], "test"), KVStore(dirs["kv"])
+  own = {r["sample_id"]: np.asarray(r["cam_to_world"]) for r in rows["model"]}
+  for i in range(len(src)):
+    s = src.get(i)
+    donor = src.get((i + 2) % 4)  # 4 test cases: two scenes of two, so the donor is the other scene's
+    assert control.donor(s.sample_id).sample_id == donor.sample_id and donor.scene_id != s.scene_id
+    c2w, info = control(Case(s, load_scene(dirs["data"], s.scene_id)[0], None))  # the model needs no grid
+    assert info["instruction_of"] == donor.sample_id
+    # This case's frames and image KV, the donor's instruction keys and values.
+    kv, d = store.get(s.sample_id), store.get(donor.sample_id)
+    swapped = type(kv)(kv.layers, kv.image_k, kv.image_v, kv.image_grid, d.text_k, d.text_v)
+    [want] = model.predictor.predict_samples([dataclasses.replace(s, instruction=donor.instruction)],
+                                             kvs=[swapped])
+    np.testing.assert_allclose(c2w, want["cam_to_world"], rtol=1e-6, atol=1e-7)
+    assert np.abs(c2w - own[s.sample_id]).max() > 1e-4  # the test model reads the instruction
+  # Through the CLI: a second row in the table.
+  out = str(tmp_path / "ctl")
+  argv = ["--data", dirs["data"], "--checkpoint", dirs["ckpt"], "--kv", dirs["kv"], "--other-instruction",
+          "--out", out, "--quiet", "--plots", "0"]
+  assert evaluate.main(argv) == 0
+  table = open(os.path.join(out, "table.md")).read()
+  assert "I-Perceive (ipjax), another case's instruction" in table and "I-Perceive (ipjax) |" in table
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--out", "x"], "nothing to evaluate"),
+    (["--baseline", "start", "--other-instruction", "--out", "x"], "--other-instruction needs --checkpoint"),
     (["--baseline", "start", "--out", "x", "--data", "/no/such/data"], "--data /no/such/data"),
     (["--checkpoint", "/no/such/ckpt", "--out", "x"], "no such checkpoint"),
 ])
