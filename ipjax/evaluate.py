@@ -5,14 +5,14 @@
 
 Methods: the model (`--checkpoint`, with precomputed KV from `--kv` or the VLM on the fly from `--vlm`)
 and any baselines (`--baseline start|nbv|face`, `ipjax.baselines`); `--other-instruction` adds the model
-given another case's instruction, a control for how much it uses the language. Cases are grouped by scene, so each
-scene's occupancy grid, surface voxels and distance transform are built once (`metrics.SceneGrid`);
-per case every method predicts one camera-to-world pose in the world frame (the model's normalised
-output times the loader's `scale`, composed with the start camera), the predicted view is rendered
-with the synthetic renderer at the sample's resolution and intrinsics (the robot's camera, for every
-method), and the metrics are computed (`ipjax.metrics`): e_t (m), e_r (deg), voxel-matching F1
-(k = 2), constraint violation (target not visible in the render, or a collision), and the method's
-runtime (the model: VLM KV when computed on the fly plus the geometric forward, compilation
+given another case's instruction, a control for how much it uses the language. Cases are grouped by
+scene, so each scene's occupancy grid, surface voxels and distance transform are built once
+(`metrics.SceneGrid`); per case every method predicts one camera-to-world pose in the world frame (the
+model's normalised output times the loader's `scale`, composed with the start camera), the predicted
+view is rendered with the synthetic renderer at the sample's resolution and intrinsics (the robot's
+camera, for every method), and the metrics are computed (`ipjax.metrics`): e_t (m), e_r (deg),
+voxel-matching F1 (k = 2), constraint violation (target not visible in the render, or a collision), and
+the method's runtime (the model: VLM KV when computed on the fly plus the geometric forward, compilation
 excluded; baselines: their wall time). The model gets as many observed frames as it was trained with
 (`--max-frames` to change it; extra context frames are subsampled evenly, as the loader does).
 

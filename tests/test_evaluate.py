@@ -108,7 +108,8 @@ def test_model_errors_agree_with_the_trainers_on_loader_batches(evaluated, dirs)
       assert r["e_t"] == pytest.approx(metres, rel=1e-4, abs=1e-5)
       start = by_start_id[str(batch["sample_id"][0])]  # the trainer's start-pose reference
       assert start["e_r"] == pytest.approx(float(e["start_r_err_deg"]), abs=1e-3)
-      assert start["e_t"] == pytest.approx(float(e["start_t_err"]) * float(batch["scale"][0]), rel=1e-4, abs=1e-5)
+      start_metres = float(e["start_t_err"]) * float(batch["scale"][0])
+      assert start["e_t"] == pytest.approx(start_metres, rel=1e-4, abs=1e-5)
 
 
 def test_outputs_table_and_plots(evaluated, dirs, capsys):
