@@ -50,8 +50,9 @@ class ViewTemplate:
     return self.categories is None or obj.category in self.categories
 
 
-RELATIONS = ("next to", "near", "beside", "close to", "by")  # "by" only for a window or a door
 ON_WALL = ("door", "window")  # flush with a wall: seen only from the room side
+RELATIONS = ("next to", "near", "beside", "close to")  # target to landmark
+BY = "by"  # the relation to a landmark on the wall (ON_WALL) only
 TEMPLATES: tuple[ViewTemplate, ...] = (
     ViewTemplate("look_at", "object", (
         "look at the {obj}", "get a clear view of the {obj}", "center the {obj} in the view",
@@ -172,7 +173,7 @@ def landmark_relation(target: SceneObject, scene: Scene, rng: np.random.Generato
     return None
   marks.sort(key=lambda m: m[0])
   d, mark = marks[int(rng.integers(min(2, len(marks))))]
-  words = list(RELATIONS[:-1]) + (["by"] if mark.category in ("window", "door") else [])
+  words = list(RELATIONS) + ([BY] if mark.category in ON_WALL else [])
   return f"{words[int(rng.integers(len(words)))]} the {base_words(mark)}", mark.instance_id
 
 
@@ -202,7 +203,7 @@ def phrasing_corpus() -> list[str]:
   nouns = [f"{c} {k}" for c in COLOURS for k in categories]
   nouns += [f"{s} {c} table" for s in ("round", "rectangular") for c in COLOURS]
   nouns += [f"plant in the {c} pot" for c in COLOURS] + ["potted plant", "window", *categories]
-  nouns += [f"{n} {r} the {m}" for n in ("vase", "chair") for r in (*RELATIONS, "on") for m in nouns[:24]]
+  nouns += [f"{n} {r} the {m}" for n in ("vase", "chair") for r in (*RELATIONS, BY, "on") for m in nouns[:24]]
   out = []
   for t in TEMPLATES:
     for i, text in enumerate(t.texts):

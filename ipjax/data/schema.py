@@ -105,12 +105,12 @@ class Sample:
     rounded to integers), the convention Qwen3-VL grounds points in, so the string does not change
     when the images are resized.
     """
-    out: dict[str, Any] = {"text": self.instruction["text"]}
+    point = None
     if self.instruction.get("point") is not None:
       h, w = self.frame_size
       x, y = self.instruction["point"]
-      out["point"] = [int(round(x / w * POINT_SCALE)), int(round(y / h * POINT_SCALE))]
-    return json.dumps(out, separators=(",", ":"), ensure_ascii=False)
+      point = [int(round(x / w * POINT_SCALE)), int(round(y / h * POINT_SCALE))]
+    return instruction_json(self.instruction["text"], point)
 
   def validate(self) -> "Sample":
     """Checks every field; raises SampleError(sample_id, field, message) at the first problem."""
@@ -200,6 +200,14 @@ class Sample:
     except (TypeError, ValueError) as e:
       fail("meta", f"not JSON-serialisable ({e})")
     return self
+
+
+def instruction_json(text: str, point: list[int] | None = None) -> str:
+  """The instruction string the VLM reads (`Sample.instruction_json`); point in [0, POINT_SCALE]."""
+  out: dict[str, Any] = {"text": text}
+  if point is not None:
+    out["point"] = point
+  return json.dumps(out, separators=(",", ":"), ensure_ascii=False)
 
 
 def _is_numeric_seq(x) -> bool:

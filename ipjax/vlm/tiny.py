@@ -67,9 +67,9 @@ def word_tokenizer(corpus: list[str] | None = None) -> Qwen2Tokenizer:
   dataset, `ipjax.data.instructions.phrasing_corpus`), until every word in it is one token.
 
   Qwen's own BPE makes common English words single tokens; with bytes only, a random model's keys and
-  values spread each word over its letters, and a model fusing them must first learn to spell (the tiny
-  pre-training recipe could not: its grounding losses stayed at their priors). Text outside the corpus
-  still tokenises, down to bytes. Same pre-tokenizer (Qwen's split regex + byte-level) as the real one.
+  values spread each word over its letters, and a model fusing them must first learn to spell. Text
+  outside the corpus still tokenises, down to bytes. Same pre-tokenizer (Qwen's split regex +
+  byte-level) as the real one.
   """
   from tokenizers import trainers
   if corpus is None:
@@ -92,10 +92,12 @@ def word_tokenizer(corpus: list[str] | None = None) -> Qwen2Tokenizer:
 @functools.lru_cache(maxsize=1)
 def _default_word_tokenizer() -> Qwen2Tokenizer:
   from ipjax.data.instructions import phrasing_corpus
+  from ipjax.data.schema import POINT_SCALE, instruction_json
   corpus = phrasing_corpus()
-  # As the VLM reads them: the sample's instruction JSON (ipjax.data.schema), with and without a point.
-  corpus += [json.dumps({"text": t, "point": [0.5, 0.5]}, separators=(",", ":")) for t in corpus[:64]]
-  corpus += [json.dumps({"text": t}, separators=(",", ":")) for t in corpus[:64]]
+  # As the VLM reads them: the sample's instruction JSON, with and without a point.
+  half = POINT_SCALE // 2
+  corpus += [instruction_json(t, [half, half]) for t in corpus[:64]]
+  corpus += [instruction_json(t) for t in corpus[:64]]
   return word_tokenizer(corpus)
 
 
