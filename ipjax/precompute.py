@@ -1,7 +1,8 @@
 """Offline Qwen3-VL keys and values for pre-training (paper eq. 1), written beside the samples.
 
   python -m ipjax.precompute --vlm PATH --data DIR --out KV_DIR [--layers 8,15,23,35] [--split train]
-      [--device cpu|cuda|cuda:N] [--dtype bf16|fp32] [--batch-size K] [--shard-size N]
+      [--device cpu|cuda|cuda:N] [--dtype fp32|bf16 (default: fp32 on CPU, bf16 on CUDA)]
+      [--batch-size K] [--shard-size N]
       [--host-index i --host-count n --worker-index j --worker-count m] [--max-vlm-tokens 256]
 
 For every sample of the chosen splits: the observed frames (start, context; never the target) and the
@@ -39,6 +40,10 @@ import numpy as np
 DEFAULT_LAYERS = (8, 15, 23, 35)
 PROMPT_VERSION = "qwen3vl-user-turn-frames-then-instruction-v1"
 EXIT_INTERRUPTED = 143
+# When the VLM forward fails on this many samples in a row before any passes (or on all, if fewer), the
+# fault is the setup (device, model, layers), not the samples: the job stops with exit 2.
+FAILED_FORWARDS_FATAL = 8
+FORWARD_FAILED = "VLM forward failed"
 
 
 class FatalError(RuntimeError):
@@ -84,7 +89,16 @@ def parse_layers(text: str) -> tuple[int, ...]:
     raise FatalError(f"--layers {text!r}: expected comma-separated integers, e.g. 8,15,23,35") from None
   if not layers or len(set(layers)) != len(layers) or list(layers) != sorted(layers):
     raise FatalError(f"--layers {text!r}: need distinct layer indices in increasing order")
+  if layers[0] < 0:  # checked here: deep inside, KVCapture would refuse it for every sample instead
+    raise FatalError(f"--layers {text!r}: layer indices are zero-based, 0 .. (decoder layers - 1); no "
+                     "negative ones")
   return layers
+
+
+def default_dtype(device: str) -> str:
+  """The compute dtype when --dtype is not given: fp32 on CPU (faster and closer to float32 there than
+  bf16, which CPUs emulate), bf16 on CUDA (tensor cores; the paper's setting)."""
+  return "fp32" if device == "cpu" else "bf16"
 
 
 def worker_slot(host_index: int, host_count: int, worker_index: int, worker_count: int) -> tuple[int, int]:
@@ -256,7 +270,7 @@ def _extract(vlm, batch: list[Item], layers, report, inputs=None) -> list[tuple[
   except Exception as e:  # noqa: BLE001 -- a sample the processor or model rejects must not stop the job
     if len(batch) > 1:
       return [r for it in batch for r in _extract(vlm, [it], layers, report)]
-    report(batch[0].sample_id, f"VLM forward failed: {type(e).__name__}: {e}")
+    report(batch[0].sample_id, f"{FORWARD_FAILED}: {type(e).__name__}: {e}")
     return []
   good = []
   for it, o in zip(batch, outs):
@@ -282,9 +296,15 @@ def run(args: argparse.Namespace, log=print) -> Summary:
   gid, total = worker_slot(args.host_index, args.host_count, args.worker_index, args.worker_count)
   if args.batch_size < 1 or args.shard_size < 1:
     raise FatalError("--batch-size and --shard-size must be positive")
+  if args.limit is not None and args.limit < 0:
+    raise FatalError(f"--limit {args.limit}: must be 0 or more")
+  if not 1 <= args.min_vlm_tokens <= args.max_vlm_tokens:  # before the VLM loads, not after
+    raise FatalError(f"need 1 <= --min-vlm-tokens ({args.min_vlm_tokens}) <= --max-vlm-tokens "
+                     f"({args.max_vlm_tokens})")
   if args.threads:
     torch.set_num_threads(args.threads)
   device = resolve_device(args.device, args.worker_index)
+  dtype = args.dtype or default_dtype(device)
   try:
     manifest = records.read_manifest(args.data)
   except (FileNotFoundError, ValueError) as e:
@@ -294,7 +314,7 @@ def run(args: argparse.Namespace, log=print) -> Summary:
   if missing:
     raise FatalError(f"--data {args.data}: no split {missing[0]!r} (has {sorted(manifest['splits'])})")
   try:
-    vlm = hf_kv.load_vlm(args.vlm, device=device, dtype=args.dtype, max_tokens=args.max_vlm_tokens,
+    vlm = hf_kv.load_vlm(args.vlm, device=device, dtype=dtype, max_tokens=args.max_vlm_tokens,
                          min_tokens=args.min_vlm_tokens)
   except (hf_kv.VLMError, ValueError) as e:
     raise FatalError(str(e)) from None
@@ -304,7 +324,7 @@ def run(args: argparse.Namespace, log=print) -> Summary:
     raise FatalError(f"--layers {args.layers}: the VLM has {vlm.num_layers} decoder layers "
                      f"(0..{vlm.num_layers - 1})")
 
-  extra = {"prompt": PROMPT_VERSION, "compute_dtype": args.dtype,
+  extra = {"prompt": PROMPT_VERSION, "compute_dtype": dtype,
            "vlm_config": _config_digest(args.vlm), "vlm_num_layers": vlm.num_layers}
   want = {"layers": list(layers), "kv_heads": vlm.kv_heads, "head_dim": vlm.head_dim,
           "image_policy": vlm.policy.describe(), **extra}
@@ -326,16 +346,29 @@ def run(args: argparse.Namespace, log=print) -> Summary:
 
   sink = ShardSink(args.out, f"kv-{gid:05d}-of-{total:05d}", args.shard_size, vlm.policy.describe(), extra,
                    summary)
-  log(f"precompute: worker {gid} of {total} on {device} ({args.dtype}), layers {list(layers)}, image policy "
+  log(f"precompute: worker {gid} of {total} on {device} ({dtype}), layers {list(layers)}, image policy "
       f"{vlm.policy.describe()}: {summary.assigned} samples assigned, {summary.skipped_done} already done, "
       f"{len(todo)} to do")
 
   bar = tqdm(total=summary.assigned, initial=summary.skipped_done, unit="sample", desc="precompute",
              file=sys.stderr, disable=args.quiet, dynamic_ncols=True)
 
+  forwards = {"tried": 0, "failed": 0, "first": None}
+
   def report(sid: str, why: str) -> None:
     summary.bad[sid] = why
+    if why.startswith(FORWARD_FAILED):
+      forwards["failed"] += 1
+      forwards["first"] = forwards["first"] or why
     bar.write(f"bad sample {sid!r}: {why} (skipped)")
+
+  def check_systematic() -> None:
+    """Stops the job when every forward so far failed and enough were tried to tell (see the constant)."""
+    tried, failed = forwards["tried"], forwards["failed"]
+    if written_before == 0 and tried and failed == tried >= min(FAILED_FORWARDS_FATAL, len(todo)):
+      raise FatalError(f"the VLM forward failed on all of the first {tried} samples, none passed ("
+                       f"{' '.join(str(forwards['first']).split())[:200]}): a problem of the setup (device, "
+                       "model, --layers), not of the samples")
 
   def load(chunk):
     """Decodes, checks, batches and preprocesses one window of samples (on the loader thread)."""
@@ -359,9 +392,11 @@ def run(args: argparse.Namespace, log=print) -> Summary:
         future = pool.submit(load, chunks[k + 1]) if k + 1 < len(chunks) else None
         bar.update(len(chunks[k]) - sum(len(b) for b, _ in batches))  # the bad ones
         for batch, inputs in batches:
+          forwards["tried"] += len(batch)
           for it, kv in _extract(vlm, batch, layers, report, inputs):
             sink.write(it.sample_id, kv)
             written_before += 1
+          check_systematic()
           bar.update(len(batch))
           elapsed = time.perf_counter() - start
           bar.set_postfix(done=written_before, bad=len(summary.bad),
@@ -381,7 +416,7 @@ def run(args: argparse.Namespace, log=print) -> Summary:
   finally:
     bar.close()
   summary.seconds = time.perf_counter() - start
-  _write_report(args, gid, total, layers, vlm, summary)
+  _write_report(args, gid, total, layers, vlm, summary, dtype)
   return summary
 
 
@@ -404,12 +439,12 @@ def _config_digest(vlm_path: str) -> str:
     return hashlib.sha256(f.read()).hexdigest()[:16]
 
 
-def _write_report(args, gid, total, layers, vlm, summary: Summary) -> None:
+def _write_report(args, gid, total, layers, vlm, summary: Summary, dtype: str) -> None:
   os.makedirs(os.path.join(args.out, "reports"), exist_ok=True)
   stamp = time.strftime("%Y%m%d-%H%M%S")
   path = os.path.join(args.out, "reports", f"kv-{gid:05d}-of-{total:05d}-{stamp}.json")
   rep = {"worker": gid, "workers": total, "layers": list(layers), "image_policy": vlm.policy.describe(),
-         "vlm": os.path.abspath(args.vlm), "device": str(vlm.device), "dtype": args.dtype,
+         "vlm": os.path.abspath(args.vlm), "device": str(vlm.device), "dtype": dtype,
          "assigned": summary.assigned, "skipped_done": summary.skipped_done, "written": summary.written,
          "bad": summary.bad, "seconds": round(summary.seconds, 3),
          "samples_per_s": round(summary.samples_per_s, 4),
@@ -430,7 +465,8 @@ def build_parser() -> argparse.ArgumentParser:
                   help="zero-based VLM decoder layers")
   ap.add_argument("--split", default=None, help="comma-separated splits (default: every split in the data)")
   ap.add_argument("--device", default="cpu", help="cpu, cuda (GPU worker_index %% #GPUs) or cuda:N")
-  ap.add_argument("--dtype", default="bf16", choices=["bf16", "fp32"], help="compute dtype (storage is bf16)")
+  ap.add_argument("--dtype", default=None, choices=["bf16", "fp32"],
+                  help="compute dtype (default: fp32 on cpu, bf16 on cuda; storage is always bf16)")
   ap.add_argument("--batch-size", type=int, default=1, help="samples per forward (padded on the right)")
   ap.add_argument("--shard-size", type=int, default=256,
                   help="samples per shard (a shard is the resume unit)")

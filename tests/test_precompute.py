@@ -424,6 +424,9 @@ def test_default_policy_and_real_layer_count_in_storage(tiny_dir, tmp_path):
   (["--layers", "8,99"], "decoder layers"),
   (["--layers", "15,8"], "increasing"),
   (["--layers", "a"], "comma-separated"),
+  (["--layers=-1,35"], "zero-based"),  # was a per-sample "VLM forward failed" for every sample, exit 0
+  (["--min-vlm-tokens", "20"], "--min-vlm-tokens (20) <= --max-vlm-tokens (16)"),
+  (["--limit", "-1"], "--limit"),
   (["--host-index", "2", "--host-count", "2"], "--host-index"),
   (["--device", "tpu"], "--device"),
   (["--split", "val"], "no split 'val'"),
@@ -448,3 +451,28 @@ def test_missing_inputs_and_mismatched_kv_dir(tiny_dir, tmp_path, capsys):
   assert "layers is [8, 15, 23, 35] there, [8, 15] here" in capsys.readouterr().err
   assert precompute.main(["--vlm", tiny_dir, "--data", data, "--out", str(tmp_path / "kv"), "--quiet"]) == 2
   assert "image_policy" in capsys.readouterr().err
+
+
+def test_a_forward_failing_for_every_sample_is_a_setup_error(tiny_dir, tmp_path, capsys, monkeypatch):
+  """A fault of the setup shows up in every sample's forward; it must stop the job (exit 2, one line)
+  instead of blaming each sample and exiting 0 with nothing written."""
+  data = write_data(tmp_path / "data", dataset(3))
+
+  def broken(*_a, **_k):
+    raise RuntimeError("CUDA error: out of memory")
+
+  monkeypatch.setattr(hf_kv, "extract_kv", broken)
+  assert run_cli(tiny_dir, data, tmp_path / "kv", "--batch-size", "2") == 2
+  err = [l for l in capsys.readouterr().err.strip().splitlines() if l.startswith("error: ")]
+  assert len(err) == 1 and "failed on all of the first 3 samples" in err[0] and "out of memory" in err[0]
+  assert not os.path.exists(tmp_path / "kv" / kv_store.MANIFEST)  # nothing written
+
+
+def test_compute_dtype_defaults_to_fp32_on_cpu(tiny_dir, tmp_path):
+  assert (precompute.default_dtype("cpu"), precompute.default_dtype("cuda:0")) == ("fp32", "bf16")
+  data = write_data(tmp_path / "data", dataset(1))
+  assert run_cli(tiny_dir, data, tmp_path / "kv") == 0
+  with open(tmp_path / "kv" / kv_store.MANIFEST) as f:
+    assert json.load(f)["compute_dtype"] == "fp32"
+  rep = json.load(open(next((tmp_path / "kv" / "reports").iterdir())))
+  assert rep["dtype"] == "fp32"
