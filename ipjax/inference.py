@@ -38,7 +38,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -56,6 +56,10 @@ MAX_OBSERVED = 1 + MAX_CONTEXT
 SETTINGS_FILE = "inference.json"
 TEXT_BUCKET = 128  # instruction KV is padded to a multiple of this, so few shapes compile
 DEFAULT_FOV_DEG = 60.0  # horizontal FoV assumed for the placeholder intrinsics when none are given
+MIN_IMAGE_SIDE = 32  # px: one VLM token covers 32 x 32 px, so a smaller side holds less than one token
+UPSCALE_WARN = 1.25  # images upscaled more than this (to the model's width) get a warning
+# A field of view outside this range (degrees) is degenerate: an untrained or collapsed camera head.
+SANE_FOV_DEG = (1.0, 179.0)
 # Batch keys the model reads (the rest of a loader batch is supervision or host-only).
 MODEL_KEYS = ("images", "frame_mask", "crop_box", "kv_image_k", "kv_image_v", "kv_image_mask",
               "kv_image_grid", "kv_text_k", "kv_text_v", "kv_text_mask")
@@ -122,6 +126,7 @@ class InferenceSettings:
   vlm_max_tokens: int = 256  # VLM image policy: token budget per frame
   vlm_min_tokens: int = 64  # and its floor
   max_frames: int | None = None  # observed frames in training (evaluation's default); None: all
+  max_text_tokens: int = 64  # longest instruction in training (longer samples were skipped); paper: 64
   source: str = "defaults"  # where they were read from (informational)
 
   def to_json(self) -> dict:
@@ -158,7 +163,9 @@ def read_settings(checkpoint_dir: str) -> InferenceSettings:
                              max_height=data.get("max_height", d.max_height),
                              vlm_max_tokens=int(vlm.get("max_tokens", d.vlm_max_tokens)),
                              vlm_min_tokens=int(vlm.get("min_tokens", d.vlm_min_tokens)),
-                             max_frames=data.get("max_frames", d.max_frames), source=trainer)
+                             max_frames=data.get("max_frames", d.max_frames),
+                             max_text_tokens=int(data.get("max_text_tokens", d.max_text_tokens)),
+                             source=trainer)
   return InferenceSettings()
 
 
@@ -172,7 +179,8 @@ class Request:
   instruction: the instruction text. point: optional (x, y) in start-image pixels (corner origin).
   start_depth: optional planar depth of the start image in metres [Hd, Wd] (0 = unknown; the aspect
     ratio of the images), which makes the output metric.
-  intrinsics: optional K [3, 3] of the images (pixels), used for the start camera in plots and outputs.
+  intrinsics: optional K [3, 3] of the images (pixels): the camera that moves, so the target's intrinsics
+    in the output are these (the model's field of view is reported beside them).
   start_pose: optional camera-to-world [4, 4] of the start camera, for outputs in that world frame.
   """
 
@@ -190,7 +198,9 @@ class Prediction:
 
   cam_to_world: np.ndarray  # [4, 4] target in the start camera's frame
   fov_deg: tuple[float, float]  # (horizontal, vertical) predicted field of view
-  intrinsics: np.ndarray  # [3, 3] of the predicted view at the input image size, principal point centred
+  # [3, 3] of the target view at the input image size: the request's intrinsics when given (the same
+  # camera, moved), else from the predicted field of view with the principal point at the image centre.
+  intrinsics: np.ndarray
   units: str  # "metres" or "normalised"
   scale: float | None  # metres per model unit (depth alignment), None without a start depth
   context_cam_to_world: np.ndarray  # [S, 4, 4] the model's poses of the observed frames (start first)
@@ -199,6 +209,9 @@ class Prediction:
   input_hw: tuple[int, int]
   model_hw: tuple[int, int]
   timings: dict[str, float]
+  intrinsics_source: str = "predicted"  # "given" (the request's) or "predicted" (see `intrinsics`)
+  frames_used: int = 1  # observed frames the model saw (start + context)
+  warnings: list[str] = dataclasses.field(default_factory=list)  # what makes the output doubtful
 
   def to_json(self) -> dict:
     """JSON-able dict: the pose as 4x4, quaternion (xyzw, of the camera-to-world rotation), translation
@@ -210,12 +223,14 @@ class Prediction:
 
     out = {"target": {**pose(self.cam_to_world),
                       "fov_deg": {"horizontal": self.fov_deg[0], "vertical": self.fov_deg[1]},
-                      "intrinsics": np.asarray(self.intrinsics).tolist()},
+                      "intrinsics": np.asarray(self.intrinsics).tolist(),
+                      "intrinsics_source": self.intrinsics_source},
            "frame": "start camera (OpenCV axes: x right, y down, z forward)", "units": self.units,
            "scale_m_per_unit": self.scale,
            "observed": [pose(c) for c in self.context_cam_to_world],
            "start_fov_deg": {"horizontal": self.start_fov_deg[0], "vertical": self.start_fov_deg[1]},
-           "input_hw": list(self.input_hw), "model_hw": list(self.model_hw), "timings_s": self.timings}
+           "input_hw": list(self.input_hw), "model_hw": list(self.model_hw), "frames_used": self.frames_used,
+           "warnings": list(self.warnings), "timings_s": self.timings}
     if self.world_cam_to_world is not None:
       out["world"] = pose(self.world_cam_to_world)
     return json_safe(out)
@@ -257,12 +272,16 @@ def check_request(req: Request) -> None:
                                        f"{images[0].shape[1]}x{images[0].shape[0]}; all images must have one "
                                        "size")
   h, w = images[0].shape[:2]
+  if min(h, w) < MIN_IMAGE_SIDE:
+    raise InputError("images", f"{w}x{h} is too small: at least {MIN_IMAGE_SIDE} px a side (one VLM token "
+                               f"covers {MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE} px)")
   if not isinstance(req.instruction, str) or not req.instruction.strip():
     raise InputError("instruction", "empty instruction")
   if req.point is not None:
     p = np.asarray(req.point, np.float64)
     if p.shape != (2,) or not np.all(np.isfinite(p)) or not (0 <= p[0] <= w and 0 <= p[1] <= h):
-      raise InputError("point", f"{list(np.ravel(p))} is not an (x, y) inside the {w}x{h} start image")
+      shown = ", ".join(f"{float(v):g}" for v in np.ravel(p))  # plain numbers, not numpy reprs
+      raise InputError("point", f"({shown}) is not an (x, y) inside the {w}x{h} start image")
   if req.start_depth is not None:
     d = np.asarray(req.start_depth)
     if d.ndim != 2 or not np.issubdtype(d.dtype, np.floating):
@@ -318,11 +337,16 @@ def _bucket(n: int, size: int) -> int:
 
 class Predictor:
   """A model ready to predict: the jitted forward (compiled once per input shape), the preprocessing
-  settings, and optionally the VLM for on-the-fly KV."""
+  settings, and optionally the VLM for on-the-fly KV.
+
+  log: called with a line before and after each slow phase (VLM KV, compiling, the forward), so a
+  command-line caller can say what is happening; None (the default) says nothing.
+  """
 
   def __init__(self, model: IPerceive, cfg: IPerceiveConfig,
-               settings: InferenceSettings = InferenceSettings(), vlm=None):
-    self.cfg, self.settings, self.vlm = cfg, settings, vlm
+               settings: InferenceSettings = InferenceSettings(), vlm=None,
+               log: Callable[[str], None] | None = None):
+    self.cfg, self.settings, self.vlm, self.log = cfg, settings, vlm, log
     self.patch = cfg.geometry.patch_size
     if settings.image_width % self.patch:
       raise CheckpointError(f"image width {settings.image_width} is not a multiple of the patch size "
@@ -350,6 +374,10 @@ class Predictor:
     settings = settings or read_settings(checkpoint_dir)
     vlm = load_vlm(vlm_path, cfg, settings, vlm_device, vlm_dtype) if vlm_path else None
     return cls(model, cfg, settings, vlm)
+
+  def _say(self, line: str) -> None:
+    if self.log is not None:
+      self.log(line)
 
   @property
   def needs_kv(self) -> bool:
@@ -379,10 +407,18 @@ class Predictor:
       why = hf_kv.check_instruction(self.vlm.processor, s.instruction_json())
       if why:
         raise InputError("instruction", why)
+      # Tokenised alone, the instruction gives the tokens it has in the prompt (special tokens delimit it).
+      n = len(self.vlm.processor.tokenizer(s.instruction_json(), add_special_tokens=False)["input_ids"])
+      if n > self.settings.max_text_tokens:
+        most = self.settings.max_text_tokens
+        raise InputError("instruction", f"{n} tokens ({len(s.instruction['text'])} characters); the model "
+                                        f"was trained on at most {most} (max_text_tokens): shorten it")
     t0 = time.perf_counter()
+    self._say(f"VLM keys and values of {sum(s.num_observed for s in samples)} frames and the instruction ...")
     outs = hf_kv.extract_kv(self.vlm, [(s.observed_images(), s.instruction_json()) for s in samples],
                             self.cfg.vlm_layers, storage_bf16=True)
     seconds = time.perf_counter() - t0
+    self._say(f"VLM keys and values: {seconds:.1f} s")
     return [SampleKV(layers=o.layers, image_k=o.image_k, image_v=o.image_v, image_grid=o.image_grid,
                      text_k=o.text_k, text_v=o.text_v) for o in outs], seconds
 
@@ -408,12 +444,18 @@ class Predictor:
     key = tuple((k, v.shape, str(v.dtype)) for k, v in sorted(inputs.items()))
     self.last_compile_s = 0.0
     if key not in self._compiled:
+      hw = "x".join(map(str, inputs["images"].shape[-2:-4:-1]))
+      self._say(f"compiling the geometric model for {inputs['images'].shape[1]} frames of {hw} px (once per "
+                "input shape; an XLA 'slow_operation_alarm ... Very slow compile?' line meanwhile is only "
+                "its timer) ...")
       t0 = time.perf_counter()
       self._compiled[key] = self._jit.lower(self._state, inputs).compile()
       self.last_compile_s = time.perf_counter() - t0
+      self._say(f"compiled in {self.last_compile_s:.1f} s")
     t0 = time.perf_counter()
     out = jax.block_until_ready(self._compiled[key](self._state, inputs))
     seconds = time.perf_counter() - t0
+    self._say(f"geometric forward: {seconds:.2f} s")
     return {k: np.asarray(v) for k, v in out.items()}, seconds
 
   def _kv_for(self, samples: Sequence[Sample], kvs) -> tuple[list[SampleKV] | None, float]:
@@ -484,9 +526,14 @@ class Predictor:
       in_h, in_w = s.frame_size
       y0, x0, y1, x1 = pipeline.source_window(in_h, in_w, hw)
       fov_w, fov_h = (float(v) for v in fov[i, -1])
-      with np.errstate(divide="ignore"):  # a zero FoV (untrained head) has an infinite focal length
-        k = geometry.intrinsics_matrix(geometry.focal_from_fov(fov_w, x1 - x0),
-                                       geometry.focal_from_fov(fov_h, y1 - y0), in_w / 2, in_h / 2)
+      if req.intrinsics is not None:  # the camera that moves: its own intrinsics, not an estimate
+        k = np.asarray(req.intrinsics, np.float64)
+      else:
+        with np.errstate(divide="ignore"):  # a zero FoV (untrained head) has an infinite focal length
+          k = geometry.intrinsics_matrix(geometry.focal_from_fov(fov_w, x1 - x0),
+                                         geometry.focal_from_fov(fov_h, y1 - y0), in_w / 2, in_h / 2)
+      warnings = self._warnings(n_obs, (in_h, in_w), (math.degrees(fov_w), math.degrees(fov_h)),
+                                given_k=req.intrinsics is not None)
       world = None
       if req.start_pose is not None:
         world = np.asarray(req.start_pose, np.float64) @ target
@@ -496,11 +543,32 @@ class Predictor:
           start_fov_deg=tuple(float(math.degrees(v)) for v in fov[i, 0]), world_cam_to_world=world,
           input_hw=(in_h, in_w), model_hw=hw,
           timings={"vlm": vlm_s / len(requests), "geometric": geo_s / len(requests),
-                   "preprocess": prep_s / len(requests), "compile": self.last_compile_s}))
+                   "preprocess": prep_s / len(requests), "compile": self.last_compile_s},
+          intrinsics_source="given" if req.intrinsics is not None else "predicted", frames_used=n_obs,
+          warnings=warnings))
     post_s = time.perf_counter() - t0
     for p in preds:
       p.timings["postprocess"] = post_s / len(requests)
     return preds
+
+  def _warnings(self, frames: int, input_hw: tuple[int, int], fov_deg: tuple[float, float],
+                given_k: bool) -> list[str]:
+    """What makes one prediction doubtful, in words: inputs outside what training saw, a degenerate FoV."""
+    out = []
+    most = self.settings.max_frames
+    if most and frames > most:
+      out.append(f"{frames} images given; the model was trained with at most {most} observed frames per "
+                 "sample (settings.max_frames); all are used")
+    h, w = input_hw
+    if self.settings.image_width > UPSCALE_WARN * w:
+      out.append(f"the {w}x{h} images are upscaled {self.settings.image_width / w:.1f}x to the model's "
+                 f"{self.settings.image_width} px width: detail is interpolated, not seen")
+    for name, v in zip(("horizontal", "vertical"), fov_deg):
+      if not (math.isfinite(v) and SANE_FOV_DEG[0] <= v <= SANE_FOV_DEG[1]):
+        out.append(f"the predicted {name} field of view is {v:.1f} deg, degenerate (an untrained or "
+                   "collapsed camera head)" + ("" if given_k else ": its focal length in target.intrinsics is "
+                                     "meaningless (null when infinite)"))
+    return out
 
 
 def depth_alignment_scale(depth: np.ndarray, pred_depth: np.ndarray, image_hw: tuple[int, int],

@@ -11,13 +11,16 @@ values are computed on the fly from `--vlm` (a local Qwen3-VL folder), and one f
 the target camera. Printed and written (`--out`) as JSON: the target's 4x4 camera-to-world,
 quaternion (xyzw), translation and field of view in the start camera's frame (OpenCV axes); metric
 when `--start-depth` is given (a 16-bit PNG in millimetres, `--depth-scale` units per metre, or a
-float .npy in metres), in the world frame as well when `--start-pose` (the start camera-to-world, 16
-numbers row-major or a text file with a 4x4 matrix; write `--start-pose=-0.5,...` when the first
-number is negative) is given. `--plot` draws the inputs and a
-top-down view (start-camera x-z plane) of the start, context and predicted cameras.
+float .npy in metres), in the world frame as well when `--start-pose` (the start camera-to-world in
+OpenCV axes: 16 numbers row-major, a text file with the matrix, or a JSON file in one of the shapes of
+POSE_FORMS; write `--start-pose=-0.5,...` when the first number is negative) is given. With
+`--intrinsics` the target's intrinsics are the given ones (the same camera, moved). `--plot` draws the
+inputs and a top-down view (start-camera x-z plane) of the start, context and predicted cameras.
 
-Bad input (an unreadable image, images of different sizes, a missing checkpoint, more than 6
-images, an empty instruction...) exits with status 2 and one line naming the problem.
+Progress (each phase and its seconds) and warnings (inputs outside what the model was trained on, a
+degenerate predicted field of view; also in the JSON's `warnings`) go to stderr; stdout is the JSON.
+Bad input (an unreadable image, images of different sizes or under 32 px, a missing checkpoint, more
+than 6 images, an empty or over-long instruction...) exits with status 2 and one line naming it.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ import math
 import os
 import re
 import sys
+import time
 
 import numpy as np
 
@@ -86,20 +90,67 @@ def parse_numbers(text: str, flag: str, count: int | tuple[int, ...]) -> np.ndar
   return values
 
 
-def read_pose(text: str) -> np.ndarray:
-  """A 4x4 camera-to-world from 16 comma-separated numbers or a text/JSON file holding a 4x4 matrix."""
+POSE_FORMS = ("a 4x4 or 3x4 matrix (rows), 16 or 12 numbers row-major, {\"cam_to_world\": matrix} (OpenCV "
+              "axes), or a transforms.json frame {\"transform_matrix\": matrix} (OpenGL axes)")
+OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])  # camera axes: y up, z back -> y down, z forward
+
+
+def as_matrix(m, where: str) -> np.ndarray:
+  """A camera-to-world [4, 4] from nested rows or flat numbers (4x4, 3x4, 16, 12); UsageError otherwise."""
+  try:
+    a = np.asarray(m, np.float64)
+  except (ValueError, TypeError):
+    raise UsageError(f"{where}: not a matrix of numbers; expected {POSE_FORMS}") from None
+  if a.shape in ((16,), (12,)):
+    a = a.reshape(-1, 4)
+  if a.shape == (3, 4):
+    a = np.concatenate([a, [[0.0, 0.0, 0.0, 1.0]]])
+  if a.shape != (4, 4):
+    raise UsageError(f"{where}: got an array of shape {list(a.shape)}; expected {POSE_FORMS}")
+  return a
+
+
+def pose_from_json(obj, where: str, start_image: str | None = None) -> np.ndarray:
+  """The start camera-to-world (OpenCV axes) from the JSON shapes in POSE_FORMS.
+
+  A whole transforms.json (a "frames" list) is accepted when one frame's file_path names the start image
+  (same file name without extension); transforms.json matrices are OpenGL/NeRF camera axes, converted.
+  """
+  if isinstance(obj, dict) and "frames" in obj and isinstance(obj["frames"], list):
+    stem = os.path.splitext(os.path.basename(start_image or ""))[0]
+    hits = [f for f in obj["frames"] if isinstance(f, dict)
+            and os.path.splitext(os.path.basename(str(f.get("file_path", ""))))[0] == stem]
+    if len(hits) != 1:
+      raise UsageError(f"{where}: a transforms.json with {len(obj['frames'])} frames, {len(hits)} of them "
+                       f"with the start image's name {stem!r}; give that frame alone or its matrix")
+    obj = hits[0]
+  if isinstance(obj, dict):
+    if "cam_to_world" in obj:
+      return as_matrix(obj["cam_to_world"], where)
+    if "transform_matrix" in obj:
+      return as_matrix(obj["transform_matrix"], where) @ OPENGL_TO_OPENCV
+    raise UsageError(f"{where}: a JSON object with keys {sorted(obj)[:8]}; expected {POSE_FORMS}")
+  return as_matrix(obj, where)
+
+
+def read_pose(text: str, start_image: str | None = None) -> np.ndarray:
+  """The start camera-to-world [4, 4] (OpenCV axes) from 16 comma-separated numbers, a text file with the
+  matrix, or a JSON file in one of the shapes of POSE_FORMS."""
+  where = f"--start-pose {text}"
   if os.path.isfile(text):
     try:
       if text.endswith(".json"):
         with open(text) as f:
-          m = np.asarray(json.load(f), np.float64)
-      else:
-        m = np.loadtxt(text, dtype=np.float64)
-    except (ValueError, OSError, json.JSONDecodeError) as e:
-      raise UsageError(f"--start-pose {text}: cannot read a 4x4 matrix ({e})") from None
-    if m.shape != (4, 4):
-      raise UsageError(f"--start-pose {text}: expected a 4x4 matrix, got shape {list(m.shape)}")
-    return m
+          return pose_from_json(json.load(f), where, start_image)
+      m = np.loadtxt(text, dtype=np.float64)
+    except UsageError:
+      raise
+    except (ValueError, OSError) as e:  # json.JSONDecodeError is a ValueError
+      raise UsageError(f"{where}: cannot read it ({' '.join(str(e).split())[:200]}); expected "
+                       f"{POSE_FORMS}") from None
+    return as_matrix(m, where)
+  if text.endswith(".json") or os.sep in text:
+    raise UsageError(f"{where}: no such file")
   return parse_numbers(text, "--start-pose", 16).reshape(4, 4)
 
 
@@ -139,13 +190,13 @@ def gather_request(a: argparse.Namespace):
                        f"{images[0].shape[1]}x{images[0].shape[0]}; all images must have one size")
   if not a.instruction.strip():
     raise UsageError("--instruction is empty")
-  point = tuple(parse_numbers(a.point, "--point", 2)) if a.point else None
+  point = tuple(float(v) for v in parse_numbers(a.point, "--point", 2)) if a.point else None
   depth = read_depth(a.start_depth, a.depth_scale) if a.start_depth else None
   k = None
   if a.intrinsics:
     fx, fy, cx, cy = parse_numbers(a.intrinsics, "--intrinsics", 4)
     k = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float64)
-  pose = read_pose(a.start_pose) if a.start_pose else None
+  pose = read_pose(a.start_pose, a.images[0]) if a.start_pose else None
   req = Request(images=images, instruction=a.instruction, point=point, start_depth=depth, intrinsics=k,
                 start_pose=pose)
   check_request(req)
@@ -202,8 +253,30 @@ def compact_json(obj) -> str:
   return re.sub(r"\[\s+([-+\d.eE,\snul]+?)\s+\]", lambda m: "[" + " ".join(m.group(1).split()) + "]", text)
 
 
+def say(line: str) -> None:
+  """Progress and warnings go to stderr, so stdout holds only the JSON."""
+  print(f"{PROG}: {line}", file=sys.stderr, flush=True)
+
+
+class Phase:
+  """`with Phase("loading the model"):` says what starts and, at the end, how long it took."""
+
+  def __init__(self, what: str):
+    self.what = what
+
+  def __enter__(self):
+    say(f"{self.what} ...")
+    self.t0 = time.perf_counter()
+    return self
+
+  def __exit__(self, exc_type, *_):
+    if exc_type is None:
+      say(f"{self.what}: {time.perf_counter() - self.t0:.1f} s")
+
+
 def main(argv=None) -> int:
   a = build_parser().parse_args(argv)
+  t_start = time.perf_counter()
   from ipjax.inference import CheckpointError, InputError, Predictor, load_model, load_vlm
   try:
     req = gather_request(a)
@@ -215,16 +288,25 @@ def main(argv=None) -> int:
     if settings.source == "defaults":
       from ipjax.inference import DEFAULTS_NOTE
       print(DEFAULTS_NOTE, file=sys.stderr)
-    model, cfg = load_model(a.checkpoint)
+    with Phase(f"loading the model from {a.checkpoint}"):
+      model, cfg = load_model(a.checkpoint)
     if cfg.fusion_layers and not a.vlm:
       raise UsageError(f"--vlm is required: the model fuses VLM keys and values at layers "
                        f"{list(cfg.fusion_layers)}")
-    vlm = load_vlm(a.vlm, cfg, settings, a.vlm_device, a.vlm_dtype) if a.vlm else None
-    predictor = Predictor(model, cfg, settings, vlm)
+    vlm = None
+    if a.vlm:
+      with Phase(f"loading the VLM from {a.vlm} on {a.vlm_device} ({a.vlm_dtype})"):
+        vlm = load_vlm(a.vlm, cfg, settings, a.vlm_device, a.vlm_dtype)
+    predictor = Predictor(model, cfg, settings, vlm, log=say)
     [pred] = predictor.predict([req])
   except (UsageError, CheckpointError, InputError) as e:
     print(f"{PROG}: error: {e}", file=sys.stderr)
     return 2
+  for w in pred.warnings:
+    say(f"warning: {w}")
+  if pred.units != "metres":
+    say("note: without --start-depth the translations are in the model's normalised units, not metres")
+  say(f"done in {time.perf_counter() - t_start:.1f} s")
   result = {"instruction": a.instruction, "images": list(a.images),
             "point": list(req.point) if req.point else None,
             "checkpoint": a.checkpoint, "settings": {**settings.to_json(), "source": settings.source},

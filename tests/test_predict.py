@@ -1,7 +1,9 @@
 """Inference: checkpoint loading, settings, the batch API, metric / world outputs, the CLI and its errors."""
 
+import dataclasses
 import json
 import os
+import re
 
 import cv2
 import numpy as np
@@ -135,11 +137,90 @@ def test_request_errors_name_the_field():
            (I.Request([im, np.zeros((40, 64, 3), np.uint8)], "x"), "images[1]"),
            (I.Request([im], "  "), "instruction"), (I.Request([im], "x", point=(70.0, 3.0)), "point"),
            (I.Request([im], "x", start_depth=np.ones((10, 10), np.float32)), "start_depth"),
-           (I.Request([im], "x", start_pose=np.diag([1.0, 1.0, -1.0, 1.0])), "start_pose")]
+           (I.Request([im], "x", start_pose=np.diag([1.0, 1.0, -1.0, 1.0])), "start_pose"),
+           (I.Request([np.zeros((20, 20, 3), np.uint8)], "x"), "images")]
   for req, field in cases:
     with pytest.raises(I.InputError) as e:
       I.check_request(req)
     assert e.value.field == field
+  with pytest.raises(I.InputError, match=r"20x20 is too small: at least 32 px"):
+    I.check_request(I.Request([np.zeros((20, 20, 3), np.uint8)], "x"))
+  # Plain numbers in the message, not numpy reprs (np.float64(900.0)).
+  with pytest.raises(I.InputError, match=r"^point: \(900, 100\) is not an \(x, y\) inside the 64x48") as e:
+    I.check_request(I.Request([im], "x", point=(np.float64(900.0), np.float64(100.0))))
+  assert "np." not in str(e.value)
+
+
+def test_given_intrinsics_are_the_targets_and_doubtful_outputs_say_so(predictor, samples, monkeypatch):
+  s = two_frame(samples)
+  h, w = s.frame_size
+  k = np.array([[70.0, 0, 31.19], [0, 71.0, 20.5], [0, 0, 1]])  # principal point off the image centre
+  [given, guessed] = predictor.predict([request_of(s, intrinsics=k), request_of(s)])
+  np.testing.assert_array_equal(given.intrinsics, k)
+  assert given.intrinsics_source == "given" and given.to_json()["target"]["intrinsics"] == k.tolist()
+  assert guessed.intrinsics_source == "predicted"
+  np.testing.assert_allclose(guessed.intrinsics[:2, 2], [w / 2, h / 2])
+  np.testing.assert_allclose(given.cam_to_world, guessed.cam_to_world, atol=1e-6)  # K only informs outputs
+  # 64x48 inputs to a 112 px model: upscaled 1.75x, said in the warnings (and the JSON).
+  assert any("upscaled 1.8x to the model's 112 px width" in m for m in given.warnings)
+  assert given.to_json()["warnings"] == given.warnings and given.frames_used == 2
+  # More frames than training used (settings.max_frames) and a degenerate FoV are named.
+  monkeypatch.setattr(predictor, "settings", dataclasses.replace(predictor.settings, max_frames=1))
+  [p] = predictor.predict([request_of(s)])
+  assert any("2 images given; the model was trained with at most 1 observed frames" in m for m in p.warnings)
+  out = predictor._warnings(2, (480, 640), (60.0, 0.0), given_k=False)
+  assert len(out) == 2 and "vertical field of view is 0.0 deg, degenerate" in out[1] and "null" in out[1]
+  assert predictor._warnings(1, (480, 640), (60.0, 45.0), given_k=False) == []
+
+
+def test_instructions_longer_than_training_are_refused(predictor, samples, monkeypatch):
+  s = two_frame(samples)
+  sample = I.request_sample(request_of(s))
+  [kv], _ = predictor.vlm_kv([sample])
+  tok = predictor.vlm.processor.tokenizer
+  # The check counts what the KV holds: the instruction JSON tokenised alone.
+  assert len(tok(sample.instruction_json(), add_special_tokens=False)["input_ids"]) == kv.num_text_tokens
+  long = ("look at the red chair from its left side " * 125)[:5000]
+  with pytest.raises(I.InputError, match=r"^instruction: \d+ tokens \(5000 characters\); the model was "
+                                         r"trained on at most 64 \(max_text_tokens\)"):
+    predictor.predict([I.Request(images=list(s.observed_images()), instruction=long)])
+  monkeypatch.setattr(predictor, "settings",
+                      dataclasses.replace(predictor.settings, max_text_tokens=kv.num_text_tokens))
+  predictor.predict([request_of(s)])  # exactly at the limit is fine
+
+
+def test_read_pose_accepts_the_common_shapes(tmp_path):
+  rng = np.random.default_rng(0)
+  q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+  c2w = np.eye(4)
+  c2w[:3, :3], c2w[:3, 3] = q * np.sign(np.linalg.det(q)), [0.5, -1.0, 2.0]
+  gl = c2w @ np.diag([1.0, -1.0, -1.0, 1.0])  # the same camera in OpenGL axes (y up, z back)
+
+  def write(name, obj):
+    path = tmp_path / name
+    path.write_text(json.dumps(obj) if name.endswith(".json") else obj)
+    return str(path)
+
+  shapes = [write("list.json", c2w.tolist()), write("obj.json", {"cam_to_world": c2w.tolist()}),
+            write("rows34.json", c2w[:3].tolist()), write("flat.json", c2w.ravel().tolist()),
+            write("frame.json", {"file_path": "images/start.png", "transform_matrix": gl.tolist()}),
+            write("transforms.json", {"camera_angle_x": 1.0, "frames": [
+                {"file_path": "images/other.png", "transform_matrix": np.eye(4).tolist()},
+                {"file_path": "./images/start", "transform_matrix": gl.tolist()}]}),
+            write("pose.txt", "\n".join(" ".join(map(str, r)) for r in c2w))]
+  for path in shapes:
+    np.testing.assert_allclose(predict.read_pose(path, "photos/start.jpg"), c2w, atol=1e-12, err_msg=path)
+  np.testing.assert_allclose(predict.read_pose(",".join(map(str, c2w.ravel()))), c2w)
+  for obj, message in [({"pose": c2w.tolist()}, "a JSON object with keys ['pose']"),
+                       ({"cam_to_world": [[1, 2], [3, 4]]}, "shape [2, 2]"),
+                       ({"cam_to_world": [["a"] * 4] * 4}, "not a matrix of numbers"),
+                       ({"frames": [{"file_path": "x.png", "transform_matrix": c2w.tolist()}]},
+                        "0 of them with the start image's name 'start'")]:
+    with pytest.raises(predict.UsageError, match=re.escape(message)) as e:
+      predict.read_pose(write("bad.json", obj), "start.png")
+    assert "cam_to_world" in str(e.value) or "frames" in str(e.value)
+  with pytest.raises(predict.UsageError, match="no such file"):
+    predict.read_pose(str(tmp_path / "missing.json"))
 
 
 # ------------------------------------------------------------------------------------------------ CLI
@@ -154,6 +235,8 @@ def files(dirs, samples, tmp_path_factory):
     cv2.imwrite(paths[-1], im[:, :, ::-1])
   cv2.imwrite(str(d / "depth.png"), np.round(s.depth[0] * 1000).astype(np.uint16))
   cv2.imwrite(str(d / "small.png"), np.zeros((30, 40, 3), np.uint8))
+  cv2.imwrite(str(d / "tiny.png"), np.zeros((20, 20, 3), np.uint8))
+  (d / "pose_object.json").write_text(json.dumps({"pose": np.eye(4).tolist()}))
   (d / "broken.png").write_bytes(b"not an image")
   return {"dir": d, "images": paths, "sample": s}
 
@@ -168,6 +251,11 @@ def files(dirs, samples, tmp_path_factory):
     ({"point": "500,3"}, "point"),
     ({"intrinsics": "1,2,3"}, "--intrinsics"),
     ({"start-pose": "1,2,3"}, "--start-pose"),
+    # A JSON object of an unknown shape: one line saying what is expected, not a TypeError traceback.
+    ({"start-pose": "pose_object.json"}, '{"cam_to_world": matrix}'),
+    ({"images": ["tiny.png"]}, "20x20 is too small"),
+    ({"instruction": "look at the red chair " * 230}, "(max_text_tokens): shorten it"),
+    ({"point": "900,100"}, "point: (900, 100) is not an (x, y) inside the 64x48 start image"),
 ])
 def test_cli_bad_input_is_one_line_and_exit_2(files, dirs, capsys, monkeypatch, change, message):
   monkeypatch.chdir(files["dir"])
@@ -179,8 +267,13 @@ def test_cli_bad_input_is_one_line_and_exit_2(files, dirs, capsys, monkeypatch, 
     argv += [f"--{k}", *v] if isinstance(v, list) else [f"--{k}", v]
   capsys.readouterr()
   assert predict.main(argv) == 2
-  err = capsys.readouterr().err.strip()
-  assert len(err.splitlines()) == 1 and err.startswith("ipjax.predict: error:") and message in err
+  lines = capsys.readouterr().err.strip().splitlines()
+  # One error line, the last; before it only progress lines (an input file error comes before any).
+  errors = [l for l in lines if l.startswith("ipjax.predict: error:")]
+  assert len(errors) == 1 and lines[-1] == errors[0] and message in errors[0], lines
+  assert all(l.startswith("ipjax.predict: ") for l in lines)
+  if "images" in change or "start-pose" in change:
+    assert len(lines) == 1
 
 
 @pytest.mark.slow
@@ -189,11 +282,13 @@ def test_cli_writes_json_and_plot_matching_the_api(files, dirs, predictor, capsy
   out, plot = str(files["dir"] / "res.json"), str(files["dir"] / "plot.png")
   argv = ["--checkpoint", dirs["ckpt"], "--vlm", dirs["vlm"], "--images", *files["images"],
           "--instruction", s.instruction["text"], "--start-depth", str(files["dir"] / "depth.png"),
-          "--start-pose=" + ",".join(str(v) for v in s.cam_to_world[0].ravel()), "--out", out, "--plot", plot]
+          "--start-pose=" + ",".join(str(v) for v in s.cam_to_world[0].ravel()), "--out", out, "--plot", plot,
+          "--intrinsics", "46.2,46.2,31.19,24"]
   if s.instruction.get("point"):
     argv += ["--point", ",".join(str(v) for v in s.instruction["point"])]
   assert predict.main(argv) == 0
-  printed = json.loads(capsys.readouterr().out)
+  captured = capsys.readouterr()
+  printed = json.loads(captured.out)  # stdout is the JSON alone; progress and warnings go to stderr
   with open(out) as f:
     written = json.load(f)
   assert printed == written
@@ -203,4 +298,10 @@ def test_cli_writes_json_and_plot_matching_the_api(files, dirs, predictor, capsy
   np.testing.assert_allclose(written["world"]["cam_to_world"], api.world_cam_to_world, rtol=1e-4, atol=1e-5)
   assert written["units"] == "metres" and written["scale_m_per_unit"] == pytest.approx(api.scale, rel=1e-5)
   assert set(written["timings_s"]) >= {"vlm", "geometric"}
+  # The target's intrinsics are the given ones (cx = 31.19, not the image centre 32).
+  assert written["target"]["intrinsics"] == [[46.2, 0, 31.19], [0, 46.2, 24], [0, 0, 1]]
+  assert written["target"]["intrinsics_source"] == "given" and written["frames_used"] == 2
+  for phase in ("loading the model", "loading the VLM", "compiled in", "geometric forward", "done in"):
+    assert phase in captured.err, phase
+  assert all(f"warning: {w}" in captured.err for w in written["warnings"]) and written["warnings"]
   assert os.path.getsize(plot) > 10_000 and cv2.imread(plot) is not None
