@@ -31,6 +31,7 @@ import json
 import math
 import os
 import sys
+import textwrap
 import time
 from collections.abc import Callable
 
@@ -307,7 +308,9 @@ def plot_cases(path: str, gallery, methods: list[str]) -> None:
   from ipjax import plots
   plt = plots.pyplot()
   cols = 3 + len(methods)
-  fig, axes = plt.subplots(len(gallery), cols, figsize=(2.6 * cols, 2.3 * len(gallery)), squeeze=False)
+  # Constrained layout leaves room for the wrapped instruction above each row and the map's labels.
+  fig, axes = plt.subplots(len(gallery), cols, figsize=(2.6 * cols, 2.6 * len(gallery)), squeeze=False,
+                           layout="constrained")
   colours = {"gt": "tab:green", "start": "tab:blue"}
   palette = ["tab:red", "tab:purple", "tab:brown", "tab:olive"]
   for r, (sample, scene, shots) in enumerate(gallery):
@@ -315,7 +318,10 @@ def plot_cases(path: str, gallery, methods: list[str]) -> None:
     ax[0].imshow(sample.images[0])
     ax[0].set_title(f"start ({sample.num_context} ctx)", fontsize=7)
     ax[1].imshow(sample.images[-1])
-    ax[1].set_title("target (GT): " + sample.instruction["text"][:38], fontsize=7)
+    text = textwrap.wrap(sample.instruction["text"], 44)  # whole, on up to 3 lines
+    if len(text) > 3:
+      text = text[:2] + [textwrap.shorten(" ".join(text[2:]), 44, placeholder=" ...")]
+    ax[1].set_title("target (GT): " + "\n".join(text), fontsize=6)
     for c, name in enumerate(methods):
       rgb, row, _ = shots[name]
       ax[2 + c].imshow(rgb)
@@ -334,8 +340,9 @@ def plot_cases(path: str, gallery, methods: list[str]) -> None:
              for c, n in enumerate(methods) if n != "start"]  # the start baseline is the start camera
     plots.topdown(ax[-1], cams, (0, 1), ("x (m)", "y (m)"), length=0.5)
     ax[-1].set_aspect("equal", adjustable="box")
-    ax[-1].set_xlim(-1, scene.size[0] + 1)  # predictions far outside the room are off the map
-    ax[-1].set_ylim(-1, scene.size[1] + 1)
+    # The room and every camera within a room's size of it; cameras further out sit on the map's edge.
+    plots.fit_view(ax[-1], cams, (0, 1), (-1, -1), (scene.size[0] + 1, scene.size[1] + 1),
+                   reach=max(scene.size[0], scene.size[1]))
     ax[-1].tick_params(labelsize=6)
   plots.save(fig, path)
 

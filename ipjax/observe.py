@@ -75,9 +75,28 @@ def measured_peak_flops(n: int = 2048, reps: int = 5) -> float:
   return 2 * n ** 3 / float(np.median(times))
 
 
+# Validation pose errors beside those of not moving (the start pose): the floor a model must beat.
+ERROR_PAIRS = (("target_r_err_deg", "start_r_err_deg", "rotation error (deg)"),
+               ("target_t_err", "start_t_err", "translation error (normalised)"))
+
+
+def error_series(last: dict[tuple[str, int], dict]) -> list[tuple[str, str, str, list, list, list]]:
+  """(model key, start key, title, steps, model errors, start errors) per ERROR_PAIRS entry in the eval
+  lines of `last` ((split, step) -> row), steps in order."""
+  out = []
+  for model_key, start_key, title in ERROR_PAIRS:
+    evals = sorted((s, r) for (sp, s), r in last.items()
+                   if sp == "eval" and model_key in r and start_key in r)
+    if evals:
+      out.append((model_key, start_key, title, [s for s, _ in evals], [r[model_key] for _, r in evals],
+                  [r[start_key] for _, r in evals]))
+  return out
+
+
 def plot_metrics(workdir: str, out: str | None = None,
                  keys: tuple[str, ...] = ("total", "camera", "depth", "point", "mask", "heatmap")) -> str:
-  """PNG of the train (and eval) losses in `workdir/metrics.jsonl`; returns its path."""
+  """PNG of the train (and eval) losses in `workdir/metrics.jsonl`, then one panel per ERROR_PAIRS entry
+  found in the eval lines (the model's target-pose error against the start pose's); returns its path."""
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
@@ -86,7 +105,9 @@ def plot_metrics(workdir: str, out: str | None = None,
   for row in rows:  # steps redone after a resume: the last entry wins
     last[(row["split"], row["step"])] = row
   present = [k for k in keys if any(k in r for r in last.values())]
-  fig, axes = plt.subplots(1, len(present), figsize=(3.2 * len(present), 3.0), squeeze=False)
+  pairs = error_series(last)
+  n = max(len(present) + len(pairs), 1)
+  fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.0), squeeze=False)
   for ax, key in zip(axes[0], present):
     for split, style in (("train", "-"), ("eval", "o-")):
       pts = sorted((s, r[key]) for (sp, s), r in last.items() if sp == split and key in r)
@@ -96,6 +117,12 @@ def plot_metrics(workdir: str, out: str | None = None,
     ax.set_xlabel("step")
     ax.set_yscale("log" if all(r.get(key, 1) > 0 for r in last.values()) else "linear")
     ax.legend(fontsize=7)
+  for ax, (model_key, start_key, title, steps, model, start) in zip(axes[0][len(present):], pairs):
+    ax.plot(steps, model, "o-", color="tab:red", markersize=3, label=f"model ({model_key})")
+    ax.plot(steps, start, "s--", color="tab:gray", markersize=3, label=f"not moving ({start_key})")
+    ax.set_title(f"val {title}", fontsize=10)
+    ax.set_xlabel("step")
+    ax.legend(fontsize=6, title="lower is better", title_fontsize=6)
   fig.tight_layout()
   out = out or os.path.join(workdir, "losses.png")
   fig.savefig(out, dpi=110)

@@ -71,6 +71,29 @@ def room_outline(ax, size: Sequence[float], boxes: Sequence[tuple[np.ndarray, np
                                    color="tab:orange" if k == highlight else "0.8", alpha=0.6, lw=0))
 
 
+def fit_view(ax, cameras: Sequence[tuple[np.ndarray, float | None, str, str | None]], axes: tuple[int, int],
+             lo: Sequence[float], hi: Sequence[float], reach: float) -> None:
+  """Axis limits: the box [lo, hi] grown to hold every camera centre within `reach` of it (so a prediction
+  just outside the room stays on the map); a centre further out is drawn at the map's edge as an open
+  marker of its colour with its coordinates, instead of silently falling off the map."""
+  a, b = axes
+  centres = np.array([np.asarray(c[0], np.float64)[:3, 3][[a, b]] for c in cameras]).reshape(-1, 2)
+  lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+  inside = np.all((centres >= lo - reach) & (centres <= hi + reach), axis=1)
+  if inside.any():
+    lo = np.minimum(lo, centres[inside].min(0) - 0.3)
+    hi = np.maximum(hi, centres[inside].max(0) + 0.3)
+  ax.set_xlim(lo[0], hi[0])
+  ax.set_ylim(lo[1], hi[1])
+  for (c2w, _, color, _), p, ok in zip(cameras, centres, inside):
+    if ok:
+      continue
+    q = np.clip(p, lo, hi)
+    ax.plot(q[0], q[1], "o", ms=7, mfc="none", mec=color, mew=1.5, clip_on=False)
+    ax.annotate(f"({p[0]:.0f}, {p[1]:.0f})", q, fontsize=5, color=color, textcoords="offset points",
+                xytext=(-12 if q[0] >= hi[0] else 2, -8 if q[1] >= hi[1] else 3), annotation_clip=False)
+
+
 def save(fig, path: str) -> None:
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
   fig.savefig(path, dpi=110, bbox_inches="tight")

@@ -226,7 +226,10 @@ def plot_prediction(path: str, req, pred, image_names) -> None:
   from ipjax import plots
   plt = plots.pyplot()
   n = len(req.images)
-  fig, axes = plt.subplots(1, n + 1, figsize=(3.2 * (n + 1), 3.2))
+  # Constrained layout keeps room for the map's axis label and tick labels, which otherwise slid under
+  # the context photo beside it; the map gets a wider column for its labels.
+  fig, axes = plt.subplots(1, n + 1, figsize=(3.2 * n + 4.0, 3.4), layout="constrained",
+                           gridspec_kw={"width_ratios": [1.0] * n + [1.25]})
   for i, (ax, im) in enumerate(zip(axes[:n], req.images)):
     ax.imshow(im)
     ax.set_title(("start: " if i == 0 else f"context {i}: ") + os.path.basename(image_names[i]), fontsize=8)
@@ -243,6 +246,7 @@ def plot_prediction(path: str, req, pred, image_names) -> None:
   units = "m" if pred.units == "metres" else "model units"
   plots.topdown(axes[n], cams, (0, 2), (f"x ({units})", f"z forward ({units})"))
   axes[n].set_title("top-down, start camera frame", fontsize=8)
+  axes[n].tick_params(labelsize=7)
   fig.suptitle(req.instruction, fontsize=9)
   plots.save(fig, path)
 
