@@ -1,0 +1,48 @@
+"""The semantics stand-in for Qwen3-VL: the tiny Qwen3-VL trained to ground the instruction's target on the
+built-in synthetic scenes (ipjax/vlm/grounding.py).
+
+    python -m ipjax.vlm.grounding --config configs/vlm_standin.py:tiny --data data/synthetic_tiny --out DIR
+
+Variants: "tiny" (the main command's data and image policy: frames 96 x 128, 4-16 VLM tokens per frame,
+up to 6 observed frames), "smoke" (a few steps on a few samples; tests).
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+  variant = arg or "tiny"
+  if variant not in ("tiny", "smoke"):
+    raise ValueError(f"unknown variant {variant!r}: use tiny or smoke")
+  c = ml_collections.ConfigDict()
+  c.seed = 0
+  # Inputs: the precompute job's image policy (configs/pretrain.py:tiny `vlm.max_tokens, vlm.min_tokens`).
+  c.max_tokens, c.min_tokens = 16, 4
+  c.max_frames = 6  # the synthetic scenes' start + up to 5 context frames (precompute feeds them all)
+  c.max_image_tokens = 12  # the policy's 3 x 4 grid for 96 x 128 frames (padding beyond it only costs time)
+  c.max_text_tokens = 40  # the built-in instructions take <= ~30 tokens
+  c.max_entries = 2  # answer entries (visible frames) kept in the training text
+  c.answer_box = False  # state bbox_2d too (an entry then takes ~48 tokens instead of ~25)
+  c.max_answer_tokens = 64  # header + 2 point-only entries of ~25 tokens + <|im_end|>
+  c.kv_layers = (8, 35)  # the main command's fused layers (the KV probe reads these)
+  c.limit = 0  # samples per split (0: all)
+  c.eval_splits = ("val", "test")
+  # Optimisation (ipjax.optim.make_train_optimizer: AdamW, warm-up + cosine, decay on matrices).
+  c.steps = 150
+  c.batch_size = 8
+  c.lr = 3e-3
+  c.end_lr = 1e-5
+  c.warmup_steps = 20
+  c.weight_decay = 0.01
+  c.log_every = 10
+  if variant == "smoke":
+    c.limit = 6
+    c.steps = 3
+    c.batch_size = 2
+    c.warmup_steps = 1
+    c.log_every = 1
+    c.max_entries = 1
+    c.max_answer_tokens = 40
+  return c

@@ -1,0 +1,192 @@
+"""The semantics stand-in (ipjax/vlm/grounding.py): its LM loss against transformers', training, the HF export,
+precompute on the export, and the answer format."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import torch
+from transformers import Qwen3VLForConditionalGeneration
+
+from configs.vlm_standin import get_config
+from ipjax import precompute
+from ipjax.data import records
+from ipjax.data.schema import Sample
+from ipjax.vlm import grounding as g
+from ipjax.vlm import hf_kv
+from tests.qwen3vl_helpers import frames, write_perturbed_tiny
+
+torch.set_num_threads(1)
+H, W = 96, 128
+INSTRUCTIONS = ('{"text":"look at the red chair"}', '{"text":"get a clear view of the blue box","point":[412,230]}')
+
+
+def small_cfg(**kw):
+  cfg = get_config("smoke")
+  cfg.update(kw)
+  return cfg
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+  return write_perturbed_tiny(str(tmp_path_factory.mktemp("tiny_vlm")), seed=3)
+
+
+def answers():
+  a = [g.FrameGrounding(1, (412, 230), (380, 190, 450, 275)), g.FrameGrounding(3, (5, 999), (0, 900, 20, 1000)),
+       g.FrameGrounding(2, (0, 1000), None)]
+  return [g.format_answer(a[:1]), g.format_answer([]), g.format_answer(a[:2]), g.format_answer([a[0], a[2]])]
+
+
+@pytest.fixture(scope="module")
+def batch(tiny):
+  """Two samples (2 and 3 frames) with answers, stacked, and the same texts as transformers' inputs."""
+  layout = g.make_layout(tiny, small_cfg(max_answer_tokens=160, max_text_tokens=80))  # byte-level tokenizer
+  items = [(frames(0, 2, H, W), INSTRUCTIONS[0], answers()[0]), (frames(1, 3, H, W), INSTRUCTIONS[1], answers()[2])]
+  ex = g.stack([g.example(f, i, a, layout) for f, i, a in items])
+  vlm = hf_kv.load_vlm(tiny, dtype="fp32", max_tokens=16, min_tokens=4)
+  texts = [hf_kv.build_prompt(vlm.processor, len(f), i) + g.ANSWER_OPEN + a + g.ANSWER_CLOSE for f, i, a in items]
+  hf = vlm.processor(text=texts, images=[np.ascontiguousarray(x) for f, _, _ in items for x in f], padding=True,
+                     padding_side="right", return_tensors="pt", size=vlm.policy.processor_size(),
+                     input_data_format="channels_last")
+  return ex, hf, layout
+
+
+def hf_model(path):
+  return Qwen3VLForConditionalGeneration.from_pretrained(path, dtype=torch.float32, local_files_only=True).eval()
+
+
+def flax_model(path):
+  module, params, _ = g.init_params(path)
+  return module, {k: jnp.asarray(v) for k, v in params.items()}
+
+
+def test_flax_lm_loss_equals_transformers_loss(tiny, batch):
+  ex, hf, _ = batch
+  n = hf["input_ids"].shape[1]
+  # The same tokens: the prompt of hf_kv.build_prompt, then the assistant turn.
+  for r in range(2):
+    m = hf["attention_mask"][r].bool().numpy()
+    np.testing.assert_array_equal(ex["vlm_input_ids"][r][ex["vlm_attention_mask"][r].astype(bool)],
+                                  hf["input_ids"][r].numpy()[m])
+  labels = torch.full_like(hf["input_ids"], -100)
+  scored = torch.as_tensor(ex["loss_mask"][:, :n - 1])  # logits at t score token t + 1
+  labels[:, 1:][scored] = hf["input_ids"][:, 1:][scored]
+  assert int((labels != -100).sum()) == int(ex["loss_mask"].sum()) > 40
+  with torch.no_grad():
+    out = hf_model(tiny)(**hf, labels=labels)
+  module, params = flax_model(tiny)
+  loss, count = jax.jit(lambda p, b: g.lm_loss(module.merge(p), b))(params, ex)
+  assert int(count) == int(ex["loss_mask"].sum())
+  np.testing.assert_allclose(float(loss), float(out.loss), rtol=2e-5)
+  logits = np.asarray(jax.jit(lambda p, b: g.lm_logits(module.merge(p), b))(params, ex))
+  for r in range(2):
+    m = hf["attention_mask"][r].bool().numpy()
+    np.testing.assert_allclose(logits[r, :m.sum()], out.logits[r].numpy()[m], atol=2e-4, rtol=1e-4)
+
+
+@pytest.mark.slow  # compiles the 36-layer training step (~1-2 min on a loaded CPU core)
+def test_steps_reduce_the_loss_and_the_export_matches_in_transformers(tiny, batch, tmp_path):
+  ex, hf, _ = batch
+  module, params = flax_model(tiny)
+  cfg = small_cfg(lr=3e-3, warmup_steps=1, steps=6)
+  tx, _ = g.optimizer(cfg, cfg.steps)
+  step = g.make_step(module, tx)
+  state = tx.init(params)
+  losses = []
+  for _ in range(cfg.steps):
+    params, state, m = step(params, state, ex)
+    losses.append(float(m["loss"]))
+  assert losses[-1] < 0.9 * losses[0] and all(b < a for a, b in zip(losses, losses[1:])), losses
+  with open(os.path.join(tiny, "config.json")) as f:
+    cfg_dict = json.load(f)
+  out = str(tmp_path / "hf")
+  g.export(params, cfg_dict, tiny, out)
+  logits = np.asarray(jax.jit(lambda p, b: g.lm_logits(module.merge(p), b))(params, ex))
+  with torch.no_grad():
+    ref = hf_model(out)(**hf).logits.numpy()
+  for r in range(2):
+    m = hf["attention_mask"][r].bool().numpy()
+    np.testing.assert_allclose(logits[r, :m.sum()], ref[r][m], atol=2e-4, rtol=1e-4)
+  vlm = hf_kv.load_vlm(out, dtype="fp32", max_tokens=16, min_tokens=4)
+  assert vlm.num_layers == 36
+
+
+def test_answer_format_round_trips_and_rejects_malformed():
+  for text in answers():
+    parsed = g.parse_answer(text + g.ANSWER_CLOSE, num_frames=3 if "frame\":3" in text else 2)
+    assert g.format_answer(parsed) == text
+  assert g.parse_answer("[]") == []
+  assert g.parse_answer(answers()[2])[1] == g.FrameGrounding(3, (5, 999), (0, 900, 20, 1000))
+  assert g.parse_answer(answers()[3])[1] == g.FrameGrounding(2, (0, 1000), None)
+  assert answers()[3].endswith('"point_2d":[0,1000]}]')
+  good = '{"frame":1,"point_2d":[1,2],"bbox_2d":[0,0,5,5]}'
+  bad = ["", "[", good, f"[{good}", f"[{good},]", f"[{good}{good}]", f"[{good},{good}]",  # frames not increasing
+         '[{"frame":1,"point_2d":[1,2],"bbox_2d":[0,0,5]}]', '[{"frame":1,"point_2d":[1,2000],"bbox_2d":[0,0,5,5]}]',
+         '[{"frame":1,"point_2d":[1,2],"bbox_2d":[5,0,5,5]}]', '[{"frame":0,"point_2d":[1,2],"bbox_2d":[0,0,5,5]}]',
+         '[{"frame":1,"point_2d":[-1,2],"bbox_2d":[0,0,5,5]}]', "not visible"]
+  for text in bad:
+    with pytest.raises(g.AnswerError):
+      g.parse_answer(text)
+  with pytest.raises(g.AnswerError):
+    g.parse_answer(answers()[2], num_frames=2)  # frame 3 of 2
+
+
+def test_mask_grounding_point_lies_on_the_mask_and_box_bounds_it():
+  m = np.zeros((H, W), bool)
+  m[10:30, 64:128] = True
+  m[10:12, 0:4] = True  # a far-off fragment: the point stays on the mask, the box covers both
+  gr = g.mask_grounding(m, 2)
+  assert gr.frame == 2 and g._on_mask(gr.point, m)
+  assert gr.box == (0, 104, 1000, 313)
+  assert g.mask_grounding(np.zeros((H, W), bool), 1) is None
+
+
+def synthetic_sample(sid: str, scene: str, seed: int, n_frames: int, visible: Sequence[bool]) -> Sample:
+  rng = np.random.default_rng(seed)
+  c2w = np.tile(np.eye(4), (n_frames, 1, 1))
+  c2w[:, 0, 3] = np.arange(n_frames) * 0.25
+  k = np.array([[100.0, 0, W / 2], [0, 100.0, H / 2], [0, 0, 1]])
+  inst = np.zeros((n_frames, H, W), np.int32)
+  for f in range(n_frames):
+    if visible[f]:
+      y, x = rng.integers(0, H - 20), rng.integers(0, W - 30)
+      inst[f, y:y + 20, x:x + 30] = 7
+  return Sample(sample_id=sid, scene_id=scene, images=frames(seed, n_frames, H, W), cam_to_world=c2w,
+                intrinsics=np.tile(k, (n_frames, 1, 1)), instruction={"text": f"look at the box {seed}"},
+                depth=None, instance=inst, target_object_id=7)
+
+
+@pytest.mark.slow
+def test_standin_builds_is_cached_and_precompute_reads_it(tmp_path, capsys):
+  data = str(tmp_path / "data")
+  for split, n in (("train", 4), ("val", 2), ("test", 2)):
+    samples = [synthetic_sample(f"{split}{i}", f"{split}-scene{i % 2}", 10 * i + len(split), 2 + i % 3,
+                                [bool((i + f) % 2) for f in range(2 + i % 3)]) for i in range(n)]
+    with records.ShardWriter(data, split, "shard-0") as w:
+      for s in samples:
+        w.write(s)
+  records.write_manifest(data, "test_vlm_grounding", "1")
+  out = str(tmp_path / "standin")
+  cfg = small_cfg(steps=1, answer_box=True, max_answer_tokens=72)
+  assert g.ensure_vlm_standin(cfg, data, out, progress=False) == out
+  for name in g.OUTPUTS + ("metrics.jsonl",):
+    assert os.path.isfile(os.path.join(out, name)), name
+  with open(os.path.join(out, "grounding_report.json")) as f:
+    rep = json.load(f)
+  assert set(rep["splits"]) == {"val", "test"} and rep["splits"]["val"]["samples"] == 2
+  assert 0.0 <= rep["splits"]["test"]["point_in_box_chance_random"] <= 1.0
+  mtime = os.path.getmtime(os.path.join(out, "model.safetensors"))
+  g.ensure_vlm_standin(cfg, data, out, progress=False)  # cached: nothing to do
+  assert os.path.getmtime(os.path.join(out, "model.safetensors")) == mtime
+  kv = str(tmp_path / "kv")
+  assert precompute.main(["--vlm", out, "--data", data, "--out", kv, "--quiet", "--threads", "1", "--layers", "8,35",
+                          "--max-vlm-tokens", "16", "--min-vlm-tokens", "4"]) == 0
+  with open(os.path.join(kv, "kv_manifest.json")) as f:
+    assert json.load(f)["layers"] == [8, 35]
