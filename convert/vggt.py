@@ -1,6 +1,6 @@
 """Import the official VGGT checkpoint into ipjax, and export ipjax weights to VGGT's state_dict.
 
-    python -m convert.vggt SRC OUT [--config tiny]
+    python -m convert.vggt SRC OUT [--config tiny | --config geometry_config.json]
 
 SRC is VGGT's `model.pt` (read with `torch.load(weights_only=True, mmap=True)`) or
 `model.safetensors` (read lazily without torch). OUT becomes an Orbax parameter checkpoint (see
@@ -22,7 +22,7 @@ import numpy as np
 from flax import nnx
 
 from convert.mapping import ConversionError, KeyMap, ModelTable, build_key_maps, check_keys, flax_to_torch, torch_to_flax
-from ipjax.model.config import GeometryConfig
+from ipjax.model.config import GeometryConfig, from_dict
 from ipjax.model.vggt import VGGT
 
 # The only names that differ between VGGT's state_dict and ipjax's modules.
@@ -95,18 +95,26 @@ def export_vggt(params: dict[tuple[str, ...], np.ndarray], cfg: GeometryConfig =
 
 
 def config_by_name(name: str) -> GeometryConfig:
+  """"vggt-1b", "tiny", or a JSON file of GeometryConfig fields (as `ipjax.model.config.to_dict` writes
+  them, e.g. the geometry stand-in's `geometry_config.json`)."""
   if name == "vggt-1b":
     return GeometryConfig()
   if name == "tiny":
     return GeometryConfig.tiny()
-  raise ValueError(f"unknown config {name!r}: use vggt-1b or tiny")
+  if name.endswith(".json"):
+    if not os.path.isfile(name):
+      raise FileNotFoundError(f"geometry config not found: {name}")
+    with open(name) as f:
+      return from_dict(GeometryConfig, json.load(f))
+  raise ValueError(f"unknown config {name!r}: use vggt-1b, tiny or a GeometryConfig .json file")
 
 
 def main(argv: list[str] | None = None) -> int:
   parser = argparse.ArgumentParser(prog="python -m convert.vggt", description=__doc__.split("\n\n")[0])
   parser.add_argument("src", help="VGGT model.pt or model.safetensors")
   parser.add_argument("out", help="output directory for the Orbax parameter checkpoint")
-  parser.add_argument("--config", default="vggt-1b", help="vggt-1b (default) or tiny")
+  parser.add_argument("--config", default="vggt-1b",
+                      help="vggt-1b (default), tiny, or a JSON file of GeometryConfig fields")
   args = parser.parse_args(argv)
   from ipjax.checkpoint import save_params
   try:

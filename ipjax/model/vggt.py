@@ -27,6 +27,10 @@ class VGGT(nnx.Module):
   - `depth [B, S, H, W, 1]`, `depth_conf [B, S, H, W]`;
   - `world_points [B, S, H, W, 3]`, `world_points_conf [B, S, H, W]`;
   - `layers`: {layer index: `[B, S, P, 2C]`} aggregator outputs the heads read.
+
+  `frame_mask [B, S]` (True = real frame; frame 0 must be real), when given, keeps padded frames out
+  of the global attention and the camera head's trunk, as the I-Perceive model does; their own
+  outputs are then meaningless and must be masked by the caller.
   """
 
   def __init__(self, cfg: GeometryConfig = GeometryConfig(), *, dtype=jnp.float32,
@@ -38,12 +42,12 @@ class VGGT(nnx.Module):
     self.depth_head = DPTHead(cfg, 2, "exp", rngs=rngs) if cfg.depth_head else None
     self.point_head = DPTHead(cfg, 4, "inv_log", rngs=rngs) if cfg.point_head else None
 
-  def __call__(self, images: Array) -> dict:
-    layers = self.aggregator(images)
+  def __call__(self, images: Array, frame_mask: Array | None = None) -> dict:
+    layers = self.aggregator(images, frame_mask)
     out: dict = {"layers": layers}
     hw = images.shape[2:4]
     if self.camera_head is not None:
-      poses = self.camera_head(layers[self.cfg.depth - 1])
+      poses = self.camera_head(layers[self.cfg.depth - 1], frame_mask)
       out["pose_enc_list"] = poses
       out["pose_enc"] = poses[-1]
     if self.depth_head is not None:
