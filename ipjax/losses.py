@@ -3,6 +3,8 @@
 - camera: VGGT's multi-stage L1 on the pose encoding: per refinement stage i of n, weight
   gamma^(n-1-i); T (translation, clamped at 100), R (quaternion) and FL (the two FoVs) averaged over
   valid frames (observed and target), summed over stages and divided by n; camera = T + R + 0.5 FL.
+  With `target_centre` the target frame's T compares camera centres instead, with
+  `rotation_sign_invariant` R takes the nearer of q and -q (LossConfig).
 - depth / point: VGGT's regression loss (specs/vggt.md section 7): e = ||gt - pred||_2 over channels
   at valid pixels; confidence term gamma*e*c - alpha*log(c) and the plain e, each clamped at 100 and
   quantile-filtered (values below the nearest-rank 98th percentile, when more than 1000 remain), then
@@ -24,6 +26,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from ipjax import geometry
+
 Array = jax.Array
 
 
@@ -36,6 +40,14 @@ class LossConfig:
   visibility: float = 0.5
   coord: float = 1.0
   mask: float = 1.0
+  # Beyond the paper (off by default): the target frame's (last frame's) translation term compares camera
+  # centres (-R^T t, start-camera frame) instead of VGGT's world-to-camera t. Under uncertainty L1 on t
+  # favours t's median, which -R^T decodes to a camera behind the start; on centres it favours their median.
+  target_centre: bool = False
+  # Also beyond the paper: the R term takes the nearer of q and -q (both are the same rotation). VGGT's
+  # standardised quaternions (w >= 0) flip sign across a 180-degree turn, so for targets behind the start
+  # L1 sees two opposite answers for one pose and regresses to their mean, a rotation of neither.
+  rotation_sign_invariant: bool = False
   camera_stage_gamma: float = 0.6
   camera_fov_weight: float = 0.5
   conf_gamma: float = 1.0
@@ -62,16 +74,30 @@ def _broadcast_mask(mask: Array, x: Array) -> Array:
 
 # --------------------------------------------------------------------------------------------- camera
 
+def camera_centre(pose_enc: Array) -> Array:
+  """Camera centres `[..., 3]` (-R^T t) of VGGT pose encodings `[..., 9]`, in the world (start) frame."""
+  rot = geometry.quat_to_mat(pose_enc[..., 3:7])
+  return -jnp.einsum("...ji,...j->...i", rot, pose_enc[..., :3])
+
+
 def camera_loss(pose_enc_list: list[Array], gt_pose_enc: Array, pose_mask: Array, cfg: LossConfig) -> dict:
   """pose_enc_list: n stages of `[B, T, 9]`; gt `[B, T, 9]`; pose_mask `[B, T]`."""
   n = len(pose_enc_list)
   totals = {"camera_T": 0.0, "camera_R": 0.0, "camera_FL": 0.0}
   for i, pred in enumerate(pose_enc_list):
     w = cfg.camera_stage_gamma ** (n - 1 - i)
-    diff = jnp.abs(pred.astype(jnp.float32) - gt_pose_enc)
-    t = jnp.minimum(_finite(diff[..., :3]), 100.0)
+    pred = pred.astype(jnp.float32)
+    diff = jnp.abs(pred - gt_pose_enc)
+    t = diff[..., :3]
+    if cfg.target_centre:
+      t = t.at[:, -1].set(jnp.abs(camera_centre(pred[:, -1]) - camera_centre(gt_pose_enc[:, -1])))
+    t = jnp.minimum(_finite(t), 100.0)
     totals["camera_T"] += w * masked_mean(t, _broadcast_mask(pose_mask, t))
-    totals["camera_R"] += w * masked_mean(_finite(diff[..., 3:7]), _broadcast_mask(pose_mask, diff[..., 3:7]))
+    r = diff[..., 3:7]
+    if cfg.rotation_sign_invariant:
+      flipped = jnp.abs(pred[..., 3:7] + gt_pose_enc[..., 3:7])
+      r = jnp.where((flipped.sum(-1) < r.sum(-1))[..., None], flipped, r)
+    totals["camera_R"] += w * masked_mean(_finite(r), _broadcast_mask(pose_mask, r))
     totals["camera_FL"] += w * masked_mean(_finite(diff[..., 7:]), _broadcast_mask(pose_mask, diff[..., 7:]))
   out = {k: jnp.clip(v / n, -100.0, 100.0) for k, v in totals.items()}
   out["camera"] = out["camera_T"] + out["camera_R"] + cfg.camera_fov_weight * out["camera_FL"]

@@ -106,3 +106,67 @@ def test_fusion_leaves_rows_without_valid_keys_unchanged(kind):
   out = np.asarray(layer(s, k, v, valid, None, np.arange(5, dtype=np.float32)[None].repeat(2, 0)))
   np.testing.assert_array_equal(out[1], s[1])  # no valid key: no update, not a bias
   assert np.abs(out[0] - s[0]).max() > 1e-3
+
+
+SWITCHES = dict(observed_read_text=True, target_grounding=True)
+
+
+def test_observed_frames_read_the_instruction_only_with_the_switch():
+  """With `observed_read_text` the observed frames' outputs depend on the instruction KV; without it
+  they do not (the words reach them only through global attention to the target frame, cut here by
+  comparing the observed depth maps of a model whose target frame cannot differ: one frame, same KV)."""
+  rng = np.random.default_rng(6)
+  images = rng.random((1, 1, H, W, 3), dtype=np.float32)
+  for on in (False, True):
+    cfg = IPerceiveConfig.tiny(observed_read_text=on)
+    m = create(lambda r: IPerceive(cfg, rngs=r), seed=2)
+    set_gates(m, rng, 0.5)
+    kv = random_kv(cfg, rng, 1, 1, (3, 4), t_img=12, t_txt=7)
+    other = dict(kv, text_k=kv["text_k"] + 1.0, text_v=kv["text_v"] * -1.0)
+    a, b = FORWARD(m, images, np.ones((1, 1), bool), kv), FORWARD(m, images, np.ones((1, 1), bool), other)
+    # The observed frame's semantic tokens right after the first fusion (layer 0's frame half, before any
+    # global attention could bring the target frame's reading of the words).
+    sem = slice(cfg.geometry.patch_start_idx, cfg.geometry.patch_start_idx + 48)
+    c = cfg.geometry.embed_dim
+    frame_half = lambda out: np.asarray(out["layers"][0])[:, 0, sem, :c]
+    diff = rel_l2(frame_half(b), frame_half(a))
+    assert (diff > 1e-3) if on else (diff < 1e-7), (on, diff)
+
+
+def test_grounding_cue_is_the_heatmap_weighted_point_of_the_visible_frames():
+  import jax.numpy as jnp
+
+  from ipjax.model.iperceive import grounding_cue
+  b, s, h, w, p = 1, 2, 2, 3, 2
+  heat = np.full((b, s + 1, h, w), -30.0, np.float32)
+  heat[0, 0, 1, 2] = 30.0  # frame 0: the target at patch (1, 2)
+  heat[0, 1, 0, 0] = 30.0  # frame 1: at patch (0, 0)
+  vis = np.array([[30.0, -30.0, 0.0]], np.float32)  # frame 0 sees it, frame 1 does not
+  pts = np.zeros((b, s + 1, h * p, w * p, 3), np.float32)
+  pts[0, 0, 2:4, 4:6] = [1.0, 2.0, 3.0]
+  pts[0, 1, 0:2, 0:2] = [9.0, 9.0, 9.0]
+  g = {"heatmap": jnp.asarray(heat), "visibility": jnp.asarray(vis),
+       "point": jnp.asarray(np.array([[[5.0, 3.0], [1.0, 1.0], [0.0, 0.0]]], np.float32))}
+  cue = np.asarray(grounding_cue(g, jnp.asarray(pts), jnp.ones((b, s), bool), (h * p, w * p)))
+  np.testing.assert_allclose(cue[0, :3], [1.0, 2.0, 3.0], atol=1e-4)  # frame 1 has no weight
+  np.testing.assert_allclose(cue[0, 3], 1.0, atol=1e-4)
+  np.testing.assert_allclose(cue[0, 4:6], [5.0 / 6 - 0.5, 3.0 / 4 - 0.5], atol=1e-4)
+  np.testing.assert_allclose(cue[0, 6], 1.0, atol=1e-4)
+  grad = jax.grad(lambda x: grounding_cue({**g, "heatmap": x}, jnp.asarray(pts), jnp.ones((b, s), bool),
+                                          (h * p, w * p)).sum())(jnp.asarray(heat))
+  assert float(jnp.abs(grad).max()) == 0.0  # the pose reads the heads' outputs; it does not train them
+
+
+def test_target_grounding_starts_as_a_no_op_and_then_steers_the_target_pose(inputs):
+  images, mask, kv = inputs
+  plain = create(lambda r: IPerceive(IPerceiveConfig.tiny(), rngs=r), seed=3)
+  cued = create(lambda r: IPerceive(IPerceiveConfig.tiny(**SWITCHES), rngs=r), seed=3)
+  a, b = FORWARD(plain, images, mask, kv), FORWARD(cued, images, mask, kv)
+  np.testing.assert_array_equal(np.asarray(a["pose_enc"]), np.asarray(b["pose_enc"]))  # zero-initialised
+  fc2 = cued.target_grounding_mlp.fc2.kernel
+  fc2.set_value(jax.numpy.asarray(np.random.default_rng(7).normal(size=fc2.shape).astype(np.float32)))
+  c = FORWARD(cued, images, mask, kv)
+  assert rel_l2(c["target_pose_enc"], b["target_pose_enc"]) > 1e-3
+  # The cue enters the camera head only (whose trunk then spreads it across frames); the dense heads
+  # read the aggregator, untouched.
+  np.testing.assert_array_equal(np.asarray(c["depth"]), np.asarray(b["depth"]))

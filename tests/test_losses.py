@@ -26,6 +26,47 @@ def test_camera_loss_known_offset_and_masking():
   assert float(zero["camera"]) == 0.0
 
 
+def test_target_centre_compares_camera_centres_of_the_target_frame_only():
+  from ipjax import geometry
+  rng = np.random.default_rng(2)
+  rot = geometry.axis_angle_to_mat(rng.normal(size=(2, 3, 3)))
+  centre = rng.normal(size=(2, 3, 3))
+  t = -np.einsum("bfij,bfj->bfi", rot, centre)
+  quat = np.asarray(geometry.mat_to_quat(rot))
+  gt = np.concatenate([t, quat, np.full((2, 3, 2), 1.0)], -1).astype(np.float32)
+  mask = np.ones((2, 3), bool)
+  cfg = L.LossConfig(target_centre=True)
+  # Rotating the target camera about its own centre changes t but not the centre: no T loss on the target.
+  turn = geometry.axis_angle_to_mat(np.array([0.0, 0.4, 0.0]))
+  pred = gt.copy()
+  rot_t = np.einsum("ij,bjk->bik", turn, rot[:, -1])
+  pred[:, -1, :3] = -np.einsum("bij,bj->bi", rot_t, centre[:, -1])
+  pred[:, -1, 3:7] = np.asarray(geometry.mat_to_quat(rot_t))
+  out = L.camera_loss([jnp.asarray(pred)], jnp.asarray(gt), jnp.asarray(mask), cfg)
+  np.testing.assert_allclose(out["camera_T"], 0.0, atol=1e-5)
+  assert float(L.camera_loss([jnp.asarray(pred)], jnp.asarray(gt), jnp.asarray(mask), CFG)["camera_T"]) > 1e-3
+  # A shift of the target centre by d costs |d| per axis on the target frame (1 of 3 frames).
+  pred = gt.copy()
+  shifted = centre[:, -1] + np.array([0.3, 0.0, 0.0])
+  pred[:, -1, :3] = -np.einsum("bij,bj->bi", rot[:, -1], shifted)
+  out = L.camera_loss([jnp.asarray(pred)], jnp.asarray(gt), jnp.asarray(mask), cfg)
+  np.testing.assert_allclose(out["camera_T"], 0.3 / 9, rtol=1e-4)
+
+
+def test_rotation_sign_invariant_treats_q_and_minus_q_as_one_rotation():
+  rng = np.random.default_rng(3)
+  gt = rng.normal(size=(2, 3, 9)).astype(np.float32)
+  pred = gt.copy()
+  pred[:, -1, 3:7] *= -1  # the same rotation
+  pred[0, 0, 3:7] += 0.2  # a real error elsewhere still counts, fully
+  mask = np.ones((2, 3), bool)
+  sign_free = L.camera_loss([jnp.asarray(pred)], jnp.asarray(gt), jnp.asarray(mask),
+                            L.LossConfig(rotation_sign_invariant=True))
+  np.testing.assert_allclose(sign_free["camera_R"], 0.2 * 4 / (6 * 4), rtol=1e-5)
+  plain = L.camera_loss([jnp.asarray(pred)], jnp.asarray(gt), jnp.asarray(mask), CFG)
+  assert float(plain["camera_R"]) > float(sign_free["camera_R"]) + 0.1
+
+
 def test_quantile_filter_drops_outliers_like_numpy():
   rng = np.random.default_rng(1)
   v = rng.random(3000).astype(np.float32)

@@ -106,6 +106,15 @@ class IPerceiveConfig:
   # Heads.
   grounding_head: bool = True
   mask_head: bool = True
+  # Switches beyond the paper (off in the paper's model; README "Learning checks" has their ablations).
+  # The observed frames' semantic tokens also read the instruction KV (after their image KV, through
+  # the same fusion layer the target frame uses), so words can be matched to image content per patch.
+  observed_read_text: bool = False
+  # The target frame's camera token is given the grounding result before the camera head: the
+  # heatmap-weighted predicted 3D point of the target over the observed frames (weighted by their
+  # visibility), its visibility, and the start frame's 2D point. Gradient-stopped: the grounding and
+  # point heads learn from their own losses; the pose reads them as inputs.
+  target_grounding: bool = False
 
   def __post_init__(self):
     if len(self.fusion_layers) != len(self.vlm_layers):
@@ -116,6 +125,8 @@ class IPerceiveConfig:
       raise ValueError(f"fusion must be 'cross_attention' or 'linear', got {self.fusion!r}")
     if self.query_heads % self.vlm_kv_heads:
       raise ValueError(f"fusion_query_heads {self.query_heads} must be a multiple of vlm_kv_heads {self.vlm_kv_heads}")
+    if self.target_grounding and not (self.grounding_head and self.geometry.point_head and self.geometry.camera_head):
+      raise ValueError("target_grounding needs the grounding head, the point head and the camera head")
     if self.vlm_head_dim % 4 or self.semantic_pool < 1:
       raise ValueError("vlm_head_dim must be divisible by 4 and semantic_pool >= 1")
 

@@ -38,11 +38,14 @@ from ipjax.model.config import IPerceiveConfig
 from ipjax.model.dino import interpolate_pos_embed
 from ipjax.model.dpt_head import DPTHead
 from ipjax.model.fusion import CrossFusion, LinearFusion
+from ipjax.model.layers import Mlp
 from ipjax.model.rope import patch_positions
 from ipjax.model.semantic_heads import GroundingHead, MaskHead
 from ipjax.vlm.image_policy import vlm_token_positions
 
 Array = jax.Array
+
+GROUNDING_CUE_DIM = 7  # 3D point (3), its visibility (1), start-frame 2D point (2) and visibility (1)
 
 
 def semantic_grid(h: int, w: int, pool: int) -> tuple[int, int]:
@@ -77,6 +80,30 @@ def stacked_fusion(cfg: IPerceiveConfig, dtype, attention_impl: str, rngs: nnx.R
   return make(rngs)
 
 
+def grounding_cue(grounding: dict, world_points: Array, frame_mask: Array, hw: tuple[int, int]) -> Array:
+  """What the grounding heads say about the target, as the target camera token's input `[B, 7]`.
+
+  Per observed frame, the heatmap's softmax over patches weights the predicted 3D points (the point
+  head's, start-camera frame, scene-scale units; averaged per patch) into one point; frames are averaged
+  by their visibility probability. Then that visibility (the largest over frames), and the start frame's
+  soft-argmax point (normalised to [-0.5, 0.5]) with its visibility. Gradient-stopped (config docstring).
+  """
+  s = frame_mask.shape[1]
+  heat = grounding["heatmap"][:, :s].astype(jnp.float32)  # [B, S, h, w]
+  b, _, h, w = heat.shape
+  probs = jax.nn.softmax(heat.reshape(b, s, h * w), axis=-1)
+  pts = world_points[:, :s].astype(jnp.float32)
+  ph, pw = pts.shape[2] // h, pts.shape[3] // w
+  pts = jnp.clip(pts.reshape(b, s, h, ph, w, pw, 3).mean((3, 5)).reshape(b, s, h * w, 3), -10.0, 10.0)
+  point_3d = jnp.einsum("bsp,bspc->bsc", probs, pts)
+  vis = jax.nn.sigmoid(grounding["visibility"][:, :s].astype(jnp.float32)) * frame_mask
+  weights = vis / (vis.sum(1, keepdims=True) + 1e-6)
+  start_xy = grounding["point"][:, 0].astype(jnp.float32) / jnp.asarray([hw[1], hw[0]], jnp.float32) - 0.5
+  cue = jnp.concatenate([(weights[..., None] * point_3d).sum(1), vis.max(1, keepdims=True),
+                         start_xy * vis[:, :1], vis[:, :1]], axis=-1)
+  return jax.lax.stop_gradient(cue)
+
+
 class IPerceive(nnx.Module):
   def __init__(self, cfg: IPerceiveConfig = IPerceiveConfig(), *, dtype=jnp.float32,
                attention_impl: str = "auto", remat: str = "none", rngs: nnx.Rngs):
@@ -98,6 +125,9 @@ class IPerceive(nnx.Module):
     self.fusion = stacked_fusion(cfg, dtype, attention_impl, rngs) if cfg.fusion_layers else None
     self.grounding_head = GroundingHead(2 * dim, g.patch_size, rngs=rngs) if cfg.grounding_head else None
     self.mask_head = MaskHead(2 * dim, g.patch_size, rngs=rngs) if cfg.mask_head else None
+    if cfg.target_grounding:  # zero-initialised output: an untrained cue leaves the camera head as VGGT's
+      self.target_grounding_mlp = Mlp(GROUNDING_CUE_DIM, 2 * dim, 2 * dim, rngs=rngs)
+      self.target_grounding_mlp.fc2.kernel.set_value(jnp.zeros_like(self.target_grounding_mlp.fc2.kernel[...]))
 
   # -------------------------------------------------------------------------------------------- tokens
 
@@ -148,7 +178,12 @@ class IPerceive(nnx.Module):
       obs = x[:, :s, sem].reshape(b * s, ns, -1)
       obs = layer(obs, take(kv["image_k"]).reshape(b * s, t_img, *kv["image_k"].shape[-2:]),
                   take(kv["image_v"]).reshape(b * s, t_img, *kv["image_v"].shape[-2:]), img_valid, q_pos, img_pos)
-      tgt = layer(x[:, s, sem], take(kv["text_k"]), take(kv["text_v"]), kv["text_valid"], None, txt_pos)
+      text_k, text_v = take(kv["text_k"]), take(kv["text_v"])
+      if cfg.observed_read_text:  # the same instruction read as the target's, per observed frame
+        per_frame = lambda a: jnp.repeat(a, s, axis=0)
+        obs = layer(obs, per_frame(text_k), per_frame(text_v), per_frame(kv["text_valid"]), None,
+                    per_frame(txt_pos))
+      tgt = layer(x[:, s, sem], text_k, text_v, kv["text_valid"], None, txt_pos)
       semantic = jnp.concatenate([obs.reshape(b, s, ns, -1), tgt[:, None]], axis=1)
       return x.at[:, :, sem].set(semantic.astype(x.dtype))
 
@@ -187,15 +222,12 @@ class IPerceive(nnx.Module):
     out: dict = {"layers": layers, "frame_mask": full_mask}
     hw = images.shape[2:4]
     patch_start = g.patch_start_idx + ns
-    if self.camera_head is not None:
-      poses = self.camera_head(layers[g.depth - 1], full_mask)
-      out.update(pose_enc_list=poses, pose_enc=poses[-1], target_pose_enc=poses[-1][:, -1])
+    last = layers[g.depth - 1]
     if self.depth_head is not None:
       out["depth"], out["depth_conf"] = self.depth_head(layers, hw, patch_start)
     if self.point_head is not None:
       out["world_points"], out["world_points_conf"] = self.point_head(layers, hw, patch_start)
     if self.grounding_head is not None or self.mask_head is not None:
-      last = layers[g.depth - 1]
       patches = last[:, :, patch_start:]
       semantic = last[:, :, g.patch_start_idx:patch_start][:, :, semantic_to_patch_index(h, w, pool)]
       grid = jnp.concatenate([patches, semantic], axis=-1).reshape(b, s + 1, h, w, -1)
@@ -203,4 +235,11 @@ class IPerceive(nnx.Module):
         out["grounding"] = self.grounding_head(grid, last[:, :, 0])
       if self.mask_head is not None:
         out["mask_logits"] = self.mask_head(grid)
+    if self.camera_head is not None:
+      camera_in = last
+      if cfg.target_grounding:
+        cue = grounding_cue(out["grounding"], out["world_points"], frame_mask, hw)
+        camera_in = last.at[:, s, 0].add(self.target_grounding_mlp(cue).astype(last.dtype))
+      poses = self.camera_head(camera_in, full_mask)
+      out.update(pose_enc_list=poses, pose_enc=poses[-1], target_pose_enc=poses[-1][:, -1])
     return out
