@@ -17,9 +17,11 @@ excluded; baselines: their wall time). The model gets as many observed frames as
 (`--max-frames` to change it; extra context frames are subsampled evenly, as the loader does).
 
 Writes into OUT: `<method>/cases.jsonl` (one line per case), `<method>/summary.json` (means with
-95% bootstrap intervals, 10,000 resamples), `table.md` / `table.json` (every method evaluated into
-OUT so far, laid out like the paper's Table 3), `metrics.png` (one panel per metric, intervals as
-error bars) and `cases.png` (the first cases: start, target and each method's rendered view).
+95% bootstrap intervals, 10,000 resamples), `model/paired.json` (the model minus every other method,
+case by case, with bootstrap intervals of the mean difference; printed under the table), `table.md` /
+`table.json` (every method evaluated into OUT so far, laid out like the paper's Table 3), `metrics.png`
+(one panel per metric, intervals as error bars) and `cases.png` (the first cases: start, target and
+each method's rendered view).
 """
 
 from __future__ import annotations
@@ -211,6 +213,10 @@ def run(methods: dict[str, Callable], data_dir: str, split: str, out_dir: str, l
                                 split=split, time_includes_vlm=getattr(method, "includes_vlm", None))
     with open(os.path.join(d, "summary.json"), "w") as f:
       json.dump(summaries[name], f, indent=2)
+  if "model" in rows:
+    paired = {name: paired_differences(rows["model"], rows[name]) for name in rows if name != "model"}
+    with open(os.path.join(out_dir, "model", "paired.json"), "w") as f:
+      json.dump(paired, f, indent=2)
   write_table(out_dir)
   plot_metrics(out_dir)
   if gallery:
@@ -237,6 +243,36 @@ def summarize(rows: list[dict], label: str, data_dir: str, split: str, time_incl
   out["target_missed_pct"] = 100.0 * float(np.mean([r["target_fraction"] < metrics.TARGET_VISIBLE_FRACTION
                                                    for r in rows]))
   return out
+
+
+PAIRED_METRICS = (("e_r", "e_r (deg)", 2), ("e_t", "e_t (m)", 2), ("f1", "F1", 4))
+
+
+def paired_differences(model_rows: list[dict], other_rows: list[dict]) -> dict:
+  """Per-case differences model - other on the same cases, with their 95% bootstrap interval: an
+  interval that excludes 0 says the two differ on these cases (the paired test the table's per-method
+  intervals cannot give, since the cases' difficulty is shared)."""
+  other = {r["sample_id"]: r for r in other_rows}
+  pairs = [(m, other[m["sample_id"]]) for m in model_rows if m["sample_id"] in other]
+  return {key: metrics.bootstrap_ci([float(m[key]) - float(o[key]) for m, o in pairs]) for key, _, _ in PAIRED_METRICS}
+
+
+def format_paired(out_dir: str, summaries: dict[str, dict]) -> str:
+  path = os.path.join(out_dir, "model", "paired.json")
+  if not os.path.isfile(path):
+    return ""
+  with open(path) as f:
+    paired = json.load(f)
+  paired = {k: v for k, v in paired.items() if k in summaries}
+  if not paired:
+    return ""
+  lines = ["Paired differences, model minus each other method on the same cases (mean [95% bootstrap "
+           "interval]; an interval excluding 0 is a difference):", "",
+           "| vs | " + " | ".join(t for _, t, _ in PAIRED_METRICS) + " |", "|" + "---|" * (len(PAIRED_METRICS) + 1)]
+  for name, d in paired.items():
+    cells = [f"{d[k]['mean']:+.{dg}f} [{d[k]['lo']:+.{dg}f}, {d[k]['hi']:+.{dg}f}]" for k, _, dg in PAIRED_METRICS]
+    lines.append(f"| {summaries[name]['label']} | " + " | ".join(cells) + " |")
+  return "\n" + "\n".join(lines) + "\n"
 
 
 # ================================================================================ table and plots
@@ -276,7 +312,7 @@ def format_table(summaries: dict[str, dict]) -> str:
 
 def write_table(out_dir: str) -> str:
   summaries = load_summaries(out_dir)
-  text = format_table(summaries)
+  text = format_table(summaries) + format_paired(out_dir, summaries)
   with open(os.path.join(out_dir, "table.md"), "w") as f:
     f.write(text)
   with open(os.path.join(out_dir, "table.json"), "w") as f:

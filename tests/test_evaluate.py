@@ -244,3 +244,14 @@ def test_scene_grids_are_built_once_per_scene(dirs, tmp_path, monkeypatch):
   assert len(built) == len({src.scene_id(i) for i in range(len(src))}) == 2
   scene, occ = load_scene(dirs["data"], src.scene_id(0))
   assert occ.grid.shape in built
+
+
+def test_paired_differences_match_the_cases_by_id_and_bound_the_mean():
+  from ipjax.evaluate import paired_differences
+  rng = np.random.default_rng(0)
+  model = [{"sample_id": f"s{i}", "e_r": 10.0 + i, "e_t": 1.0, "f1": 0.5 + 0.01 * rng.normal()} for i in range(40)]
+  other = [{"sample_id": f"s{i}", "e_r": 12.0 + i, "e_t": 1.0, "f1": 0.4} for i in reversed(range(40))]
+  d = paired_differences(model, other)
+  assert d["e_r"]["mean"] == pytest.approx(-2.0) and d["e_r"]["lo"] == pytest.approx(-2.0)  # same cases paired
+  assert d["e_t"]["mean"] == 0.0
+  assert 0.0 < d["f1"]["lo"] < 0.1 < d["f1"]["hi"]  # a clear difference: the interval excludes 0
