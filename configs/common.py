@@ -49,13 +49,21 @@ def base_config() -> ml_collections.ConfigDict:
       max_seq_len=0,             # padded prompt length; 0: frames x (tokens + 2) + instruction tokens + 16
       export_hf=True,            # at the end also write the LoRA-merged HF folder `WORKDIR/vlm_hf`
   ))
+  # The built-in stand-ins for the pretrained parts (configs/pretrain.py:tiny): the semantics stand-in
+  # replaces the VLM (`vlm_standin`, ipjax/vlm/grounding.py), the geometry stand-in initialises the
+  # geometric pathway (`geometry_standin`, ipjax/geometry_standin.py); ipjax.train builds them when missing.
+  c.standin = ml_collections.ConfigDict(dict(vlm=False, geometry=False))
+  # Learning checks (benchmarks/bench_learning.py): "image" or "text" replaces the KV the model reads by
+  # an oracle's that states the answer (ipjax/oracle_kv.py); "" reads the VLM's own.
+  c.oracle_kv = ""
   c.optim = ml_collections.ConfigDict(dict(
       lr=2e-4, end_lr=1e-8, warmup_steps=8000, weight_decay=0.05, b1=0.9, b2=0.95, clip_norm=1.0,
       accum_steps=1, trainable=TRAIN_ALL,
   ))
   c.schedule = ml_collections.ConfigDict(dict(epochs=5.0, steps=0))  # steps > 0 overrides epochs
   c.loss = ml_collections.ConfigDict(dict(camera=1.0, depth=1.0, point=1.0, heatmap=1.0, visibility=0.5,
-                                          coord=1.0, mask=1.0))
+                                          coord=1.0, mask=1.0, target_centre=False,
+                                          rotation_sign_invariant=False))
   c.mesh = ml_collections.ConfigDict(dict(data=-1, fsdp=1, tensor=1))
   c.ckpt = ml_collections.ConfigDict(dict(every=1000, keep=3, async_save=True))
   c.log = ml_collections.ConfigDict(dict(every=10, eval_every=5000, progress=True, mfu=True))

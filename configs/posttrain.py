@@ -32,6 +32,7 @@ def get_config(arg: str | None = None):
     raise ValueError(f"unknown variant {variant!r}: use '', tiny or smoke")
   c = pretrain.get_config(None if variant == "paper" else variant)
   c.vlm.in_loop = True
+  c.standin.geometry = False  # the geometry comes from the pre-training checkpoint (its VLM stand-in stays)
   c.vlm.lora = dict(rank=16, alpha=32.0, dropout=0.05, targets=("q_proj", "k_proj", "v_proj", "o_proj"))
   c.optim.trainable = LORA_AND_GEOMETRY
   c.loss.mask = 0.0

@@ -29,16 +29,23 @@ def get_config(arg: str | None = None):
   if variant not in ("tiny", "smoke"):
     raise ValueError(f"unknown variant {variant!r}: use '', tiny or smoke")
 
+  # The paper's architecture and losses, with four switches on (README "The recipe in miniature" has their
+  # ablation): observed frames also read the instruction, the target camera token reads the grounding
+  # heads' answer, the target's translation loss is on its camera centre, and the rotation loss does not
+  # tell q from -q (targets behind the start camera).
   c.model.size = "tiny"
   c.model.dtype = "float32"
   c.model.remat = "none"
-  c.model.iperceive = dict(fusion_layers=(0, 2), vlm_layers=(8, 35))
+  switches = dict(observed_read_text=True, target_grounding=True)
+  c.model.iperceive = dict(fusion_layers=(0, 2), vlm_layers=(8, 35), **switches)
+  c.loss.target_centre = True
+  c.loss.rotation_sign_invariant = True
   if variant == "tiny":
     # 64 channels and 6 layers (the test size has 32 and 4): its depth and point losses kept falling
     # where the test size's flattened; with ~100 tokens per frame the step costs little more.
     c.model.geometry = dict(embed_dim=64, num_heads=4, dino_heads=4, depth=6, dpt_layers=(1, 3, 4, 5),
                             camera_heads=4)
-    c.model.iperceive = dict(fusion_layers=(0, 3), vlm_layers=(8, 35))
+    c.model.iperceive = dict(fusion_layers=(0, 3), vlm_layers=(8, 35), **switches)
   c.vlm.layers = (8, 35)
   c.vlm.tiny_if_missing = True
   c.synthetic.generate = True
@@ -78,4 +85,12 @@ def get_config(arg: str | None = None):
     c.log.eval_every = 6
     c.eval_data.batches = 1
     c.log.progress = False
+  # Both stand-ins in the main command; the smoke variant's tests use the random tiny VLM and geometry
+  # (tests/test_standins_wiring.py turns the smoke stand-ins on).
+  c.standin.vlm = c.standin.geometry = variant == "tiny"
+  from configs.geometry_standin import standin_section  # imported here: that module imports this one
+  from configs.vlm_standin import get_config as vlm_standin_config
+  c.geometry_standin = standin_section(c, variant)
+  c.vlm_standin = vlm_standin_config(variant)
+  c.vlm_standin.out = f"data/vlm_standin_{variant}"
   return c

@@ -29,6 +29,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.kv_layers = (8, 35)  # the main command's fused layers (the KV probe reads these)
   c.limit = 0  # samples per split (0: all)
   c.eval_splits = ("val", "test")
+  # Samples per held-out split in the report (0: all): greedy decoding without a KV cache costs a full
+  # forward per answer token, so the main command scores the first 40 of each.
+  c.eval_limit = 40
   # Optimisation (ipjax.optim.make_train_optimizer: AdamW, warm-up + cosine, decay on matrices).
   c.steps = 150
   c.batch_size = 8
@@ -39,6 +42,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.log_every = 10
   if variant == "smoke":
     c.limit = 6
+    c.eval_limit = 0  # the same 6
     c.steps = 3
     c.batch_size = 2
     c.warmup_steps = 1

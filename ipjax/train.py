@@ -90,10 +90,55 @@ def model_config(config, kv_manifest: dict | None, vlm_cfg=None) -> IPerceiveCon
 
 # ============================================================================ built-in data
 
+def oracle_kv_dir(kv_dir: str, kind: str) -> str:
+  return f"{kv_dir.rstrip(os.sep)}_oracle_{kind}"
+
+
+STANDIN_KV_SUFFIX = "_standin"
+
+
+def resolve_builtin_paths(config) -> list:
+  """Where the built-in parts live, set in `config` on every process (process 0 then makes them):
+
+  - `standin.vlm`: the VLM is the semantics stand-in (`vlm_standin.out`) and the sources read its KV
+    (their `kv` + "_standin"), not the tiny random VLM's;
+  - `standin.geometry`: the model starts from the geometry stand-in's Orbax dir (unless
+    `init.vggt_checkpoint` names another);
+  - `oracle_kv`: the sources read an oracle's KV (ipjax/oracle_kv.py) made from theirs.
+
+  Returns the sources' KV directories before the oracle (the VLM's own). Idempotent."""
+  standin = config.get("standin") or {}
+  oracle = config.get("oracle_kv", "")
+  with config.unlocked():
+    if standin.get("vlm"):
+      config.vlm.path = config.vlm_standin.out
+    if standin.get("geometry") and not config.init.vggt_checkpoint:
+      from ipjax.geometry_standin import ORBAX
+      config.init.vggt_checkpoint = os.path.join(config.geometry_standin.out, ORBAX)
+    sources, vlm_kv = [], []
+    for s in config.data.sources:
+      kv = s.get("kv")
+      if kv and config.get("resolved_kv") is None:
+        kv = kv + STANDIN_KV_SUFFIX if standin.get("vlm") else kv
+      vlm_kv.append(kv)
+      sources.append({**s, "kv": oracle_kv_dir(kv, oracle) if kv and oracle else kv})
+    if config.get("resolved_kv") is None:
+      config.resolved_kv = vlm_kv
+      config.data.sources = sources
+  return list(config.resolved_kv)
+
+
 def ensure_builtin_data(config) -> None:
-  """For the synthetic variants: generate the scenes, the tiny VLM and the KV when they are missing."""
+  """For the synthetic variants: generate the scenes, the VLM (the tiny random one or the semantics
+  stand-in), its KV and the geometry stand-in when they are missing, and any oracle KV
+  (`resolve_builtin_paths` says which)."""
   syn, vlm = config.synthetic, config.vlm
+  base_kv = resolve_builtin_paths(config)
+  oracle = config.get("oracle_kv", "")
+  standin = config.get("standin") or {}
   if not syn.generate or jax.process_index() != 0:
+    if oracle and jax.process_index() == 0:
+      _write_oracles(config, base_kv, oracle)
     return
   from ipjax.data import synthetic
   if not os.path.exists(os.path.join(syn.dir, "manifest.json")):
@@ -103,21 +148,43 @@ def ensure_builtin_data(config) -> None:
                          "--workers", str(syn.workers), "--seed", str(config.seed)])
     if rc:
       raise TrainingError(f"synthetic data generation failed (exit {rc})")
-  if not os.path.exists(os.path.join(vlm.path, "config.json")):
+  if standin.get("vlm"):
+    from ipjax.vlm.grounding import ensure_vlm_standin
+    ensure_vlm_standin(config.vlm_standin, syn.dir, vlm.path, progress=config.log.progress)
+  elif not os.path.exists(os.path.join(vlm.path, "config.json")):
     if not vlm.tiny_if_missing:
       raise TrainingError(f"no VLM at {vlm.path!r} (a local Hugging Face Qwen3-VL folder)")
     from ipjax.vlm.tiny import write_tiny
     print(f"writing the tiny random Qwen3-VL to {vlm.path}", flush=True)
     write_tiny(vlm.path, seed=config.seed)
   from ipjax import precompute
-  for source in config.data.sources:
-    if source.get("kv"):
-      rc = precompute.main(["--vlm", vlm.path, "--data", source["path"], "--out", source["kv"],
+  for source, kv_dir in zip(config.data.sources, base_kv):
+    if kv_dir:
+      rc = precompute.main(["--vlm", vlm.path, "--data", source["path"], "--out", kv_dir,
                             "--layers", ",".join(map(str, vlm.layers)), "--dtype", "fp32",
                             "--threads", str(vlm.threads), "--max-vlm-tokens", str(vlm.max_tokens),
                             "--min-vlm-tokens", str(vlm.min_tokens), "--quiet"])
       if rc:
         raise TrainingError(f"KV precompute for {source['path']} failed (exit {rc})")
+  if oracle:
+    _write_oracles(config, base_kv, oracle)
+  if standin.get("geometry"):
+    from ipjax.geometry_standin import StandinError, ensure_geometry_standin
+    try:
+      ensure_geometry_standin(config.geometry_standin, syn.dir)
+    except StandinError as e:
+      raise TrainingError(str(e)) from None
+
+
+def _write_oracles(config, base_kv: list, kind: str) -> None:
+  from ipjax import oracle_kv
+  for source, kv_dir in zip(config.data.sources, base_kv):
+    if kv_dir and not os.path.exists(os.path.join(source["kv"], "kv_manifest.json")):
+      print(f"writing the {kind} oracle KV of {source['path']} to {source['kv']}", flush=True)
+      try:
+        oracle_kv.write_oracle(source["path"], kv_dir, kind, source["kv"], progress=config.log.progress)
+      except (ValueError, FileNotFoundError) as e:
+        raise TrainingError(f"oracle KV for {source['path']}: {e}") from None
 
 
 def kv_manifest(config) -> dict | None:
@@ -644,7 +711,7 @@ def evaluate(run: Run, state: dict, config) -> dict:
 
 def _split_count(path: str, split: str) -> int:
   from ipjax.data import records
-  return int(records.read_manifest(path)["splits"].get(split, {}).get("count", 0))
+  return int(records.read_manifest(path)["splits"].get(split, {}).get("num_samples", 0))
 
 
 def _tokens_per_batch(cfg: IPerceiveConfig, batch: dict) -> int:

@@ -563,7 +563,8 @@ def build(cfg, data_dir: str, out_dir: str, progress: bool = True, log=None) -> 
     base = write_tiny(os.path.join(work, "base"), seed=cfg.seed)  # the init: the tiny random VLM
     layout = make_layout(base, cfg)
     t0 = time.time()
-    splits = {sp: load_split(data_dir, sp, layout, cfg.max_entries, cfg.answer_box, limit=cfg.limit,
+    limit_of = lambda sp: cfg.limit if sp == "train" else (cfg.get("eval_limit", 0) or cfg.limit)
+    splits = {sp: load_split(data_dir, sp, layout, cfg.max_entries, cfg.answer_box, limit=limit_of(sp),
                              progress=progress)
               for sp in ("train", *cfg.eval_splits)}
     log(f"inputs: {', '.join(f'{k} {len(v.answers)}' for k, v in splits.items())} samples "
