@@ -9,6 +9,7 @@ VGGT's modules with VGGT's key names, and the new parts carry the Flax model's n
   fusion.{j}.{norm, q_proj, q_norm, proj}.*, fusion.{j}.gamma        (cross-attention fusion)
   fusion.{j}.{proj.*, gamma}                                          (linear fusion ablation)
   grounding_head.{norm, heatmap, vis_norm, visibility}.*, mask_head.{norm, proj}.*
+  target_grounding_mlp.{fc1, fc2}.*                                   (cfg.target_grounding)
 
 so an ipjax checkpoint exported by `python -m convert.to_torch` loads here with strict=True and runs.
 
@@ -27,6 +28,10 @@ target_pose_enc [B, 9], depth [B, S+1, H, W, 1], depth_conf, world_points [B, S+
 world_points_conf, grounding {heatmap [B, S+1, h, w], visibility [B, S+1], point [B, S+1, 2]},
 mask_logits [B, S+1, H, W], layers {layer: [B, S+1, P, 2C]}, frame_mask [B, S+1].
 
+Two switches beyond the paper (IPerceiveConfig): `observed_read_text`, the observed frames' semantic tokens
+read the instruction after their image KV, through the same fusion layer; `target_grounding`, the target
+frame's camera token gets an MLP of the grounding cue (`grounding_cue`) before the camera head.
+
 Everything runs in float32, written from the architecture as the Flax docstrings state it (not by
 translating the Flax code line by line), so that the parity tests compare two implementations.
 """
@@ -42,13 +47,15 @@ import torch
 from torch import nn
 
 from convert.torch_vggt import (
-    EPS, VGGTReference, apply_rope_2d, interpolate_pos_embed, load_state_dict_file, perturb_, rope_2d_tables,
-    token_positions,
+    EPS, Mlp, VGGTReference, apply_rope_2d, interpolate_pos_embed, load_state_dict_file, perturb_,
+    rope_2d_tables, token_positions,
 )
 from ipjax.model.config import IPerceiveConfig, from_dict
 
 FUSION_NORM_EPS = 1e-5  # LayerNorm on the semantic tokens before the query projection
 QUERY_NORM_EPS = 1e-6  # per-head RMSNorm of the queries (as the VLM's own q_norm)
+GROUNDING_CUE_DIM = 7  # target 3D point (3), its visibility (1), start-frame 2D point (2), its visibility (1)
+POINT_CLIP = 10.0  # |coordinate| bound of the per-patch predicted points the cue averages (scene-scale units)
 TOKEN_INIT_STD = 0.02  # the new learned tokens (training from scratch only; loaded weights replace it)
 CONFIG_METADATA_KEY = "ipjax_config"  # safetensors __metadata__ entry holding the model config (JSON)
 
@@ -244,6 +251,33 @@ class MaskHead(nn.Module):
     return x.permute(0, 1, 2, 4, 3, 5).reshape(B, S, h * p, w * p)
 
 
+def grounding_cue(grounding: Mapping[str, torch.Tensor], world_points: torch.Tensor, frame_mask: torch.Tensor,
+                  hw: tuple[int, int]) -> torch.Tensor:
+  """The grounding heads' answer about the target, [B, 7], detached (the pose reads it as an input).
+
+  grounding over >= S frames (heatmap [B, *, h, w], visibility [B, *], point [B, *, 2] px); world_points
+  [B, *, H, W, 3]; frame_mask [B, S] the observed frames; hw = (H, W). Of the S observed frames:
+    p_s   = sum over patches of softmax(heatmap_s) * (frame s's points averaged over each patch, each
+            coordinate clipped to +-10)
+    v_s   = sigmoid(visibility_s) * frame_mask_s
+    cue   = [sum_s v_s p_s / (sum_s v_s + 1e-6), max_s v_s, (point_0 / (W, H) - 0.5) * v_0, v_0].
+  """
+  S = frame_mask.shape[1]
+  heat = grounding["heatmap"][:, :S].float()
+  B, _, h, w = heat.shape
+  H, W = hw
+  probs = heat.flatten(-2).softmax(dim=-1)  # [B, S, h*w]
+  pts = world_points[:, :S].float()
+  ph, pw = pts.shape[2] // h, pts.shape[3] // w
+  per_patch = pts.reshape(B, S, h, ph, w, pw, 3).mean(dim=(3, 5)).clamp(-POINT_CLIP, POINT_CLIP)
+  target_3d = (probs[..., None] * per_patch.reshape(B, S, h * w, 3)).sum(2)  # [B, S, 3]
+  vis = grounding["visibility"][:, :S].float().sigmoid() * frame_mask.float()  # [B, S]
+  point_3d = (vis[..., None] * target_3d).sum(1) / (vis.sum(1, keepdim=True) + 1e-6)
+  start = grounding["point"][:, 0].float() / torch.tensor([float(W), float(H)]) - 0.5  # [B, 2] in [-.5, .5]
+  v0 = vis[:, :1]
+  return torch.cat([point_3d, vis.max(dim=1, keepdim=True).values, start * v0, v0], dim=-1).detach()
+
+
 # ----------------------------------------------------------------------------------------------------------
 # The model.
 
@@ -269,7 +303,11 @@ class IPerceiveReference(VGGTReference):
         for _ in cfg.fusion_layers])
     self.grounding_head = GroundingHead(2 * C, g.patch_size) if cfg.grounding_head else None
     self.mask_head = MaskHead(2 * C, g.patch_size) if cfg.mask_head else None
+    self.target_grounding_mlp = Mlp(GROUNDING_CUE_DIM, 2 * C, 2 * C) if cfg.target_grounding else None
     with torch.no_grad():
+      if self.target_grounding_mlp is not None:  # zero output at init: the camera head starts as VGGT's
+        nn.init.zeros_(self.target_grounding_mlp.fc2.weight)
+        nn.init.zeros_(self.target_grounding_mlp.fc2.bias)
       for t in (self.semantic_token, self.target_camera_token, self.target_register_token,
                 self.target_patch_token, self.target_pos_embed):
         nn.init.normal_(t, std=TOKEN_INIT_STD)
@@ -328,6 +366,10 @@ class IPerceiveReference(VGGTReference):
       image_k = kv["image_k"][:, j].reshape(B * S, T_img, kvh, hd)
       image_v = kv["image_v"][:, j].reshape(B * S, T_img, kvh, hd)
       obs = fuse(x[:, :S, s0:s1].reshape(B * S, ns, -1), image_k, image_v, img_valid, q_pos, img_pos)
+      if cfg.observed_read_text:  # then the instruction, as the target reads it, once per observed frame
+        per_frame = lambda t: t.repeat_interleave(S, dim=0)  # [B, ...] -> [B*S, ...], sample-major
+        obs = fuse(obs, per_frame(kv["text_k"][:, j]), per_frame(kv["text_v"][:, j]),
+                   per_frame(kv["text_valid"].bool()), None, per_frame(txt_pos))
       tgt = fuse(x[:, S, s0:s1], kv["text_k"][:, j], kv["text_v"][:, j], kv["text_valid"].bool(), None,
                  txt_pos)
       obs = obs.reshape(B, S, ns, -1)
@@ -359,21 +401,26 @@ class IPerceiveReference(VGGTReference):
     out: dict = {"layers": layers, "frame_mask": full_mask}
     ns = math.prod(semantic_grid(h, w, cfg.semantic_pool))
     patch_start = g.patch_start_idx + ns
-    if self.camera_head is not None:
-      poses = self.camera_head(layers[g.depth - 1], full_mask)
-      out.update(pose_enc_list=poses, pose_enc=poses[-1], target_pose_enc=poses[-1][:, -1])
+    last = layers[g.depth - 1]
     if self.depth_head is not None:
       out["depth"], out["depth_conf"] = self.depth_head(layers, H, W, patch_start)
     if self.point_head is not None:
       out["world_points"], out["world_points_conf"] = self.point_head(layers, H, W, patch_start)
     if self.grounding_head is not None or self.mask_head is not None:
-      last = layers[g.depth - 1]
       semantic = last[:, :, g.patch_start_idx:patch_start][:, :, patch_to_cell(h, w, cfg.semantic_pool)]
       grid = torch.cat([last[:, :, patch_start:], semantic], dim=-1).reshape(B, S + 1, h, w, -1)
       if self.grounding_head is not None:
         out["grounding"] = self.grounding_head(grid, last[:, :, 0])
       if self.mask_head is not None:
         out["mask_logits"] = self.mask_head(grid)
+    if self.camera_head is not None:  # last: with target_grounding it reads the grounding and point heads
+      camera_in = last
+      if self.target_grounding_mlp is not None:
+        cue = grounding_cue(out["grounding"], out["world_points"], frame_mask, (H, W))
+        camera_in = last.clone()
+        camera_in[:, S, 0] = last[:, S, 0] + self.target_grounding_mlp(cue)
+      poses = self.camera_head(camera_in, full_mask)
+      out.update(pose_enc_list=poses, pose_enc=poses[-1], target_pose_enc=poses[-1][:, -1])
     return out
 
   # ------------------------------------------------------------------------------------------------ files

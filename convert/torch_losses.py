@@ -6,7 +6,9 @@ losses; inputs are torch tensors in the same layouts (channels last for depth/po
 T = observed frames + target):
 
   camera      VGGT's multi-stage L1 on the pose encoding, stage i of n weighted 0.6^(n-1-i):
-              camera_T (clamped at 100), camera_R, camera_FL; camera = T + R + 0.5 FL
+              camera_T (clamped at 100), camera_R, camera_FL; camera = T + R + 0.5 FL; optionally
+              (LossConfig.target_centre) the target's T on camera centres, (rotation_sign_invariant) R
+              on the nearer of q and -q
   depth/point conf (gamma e c - alpha log c) and reg (e) through VGGT's quantile filter, plus a
               multi-scale gradient term on the masked residual
   grounding   heatmap (cross-entropy to a Gaussian at the target point, visible frames), visibility
@@ -22,8 +24,8 @@ import torch.nn.functional as F
 
 from ipjax.losses import WEIGHTED_TERMS, LossConfig
 
-__all__ = ["LossConfig", "camera_loss", "quantile_filtered_mean", "gradient_loss", "regression_loss",
-           "gaussian_heatmap", "grounding_loss", "mask_loss", "total_loss"]
+__all__ = ["LossConfig", "camera_centre", "camera_loss", "quantile_filtered_mean", "gradient_loss",
+           "regression_loss", "gaussian_heatmap", "grounding_loss", "mask_loss", "total_loss"]
 
 
 def _finite(x: torch.Tensor) -> torch.Tensor:
@@ -42,16 +44,40 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 # ----------------------------------------------------------------------------------------------- camera
 
+def camera_centre(pose_enc: torch.Tensor) -> torch.Tensor:
+  """[..., 9] pose encodings (world-to-camera t, XYZW quaternion q of R) -> camera centres -R^T t [..., 3].
+
+  R^T is the rotation of the conjugate quaternion; with q normalised to (v, w),
+  R^T t = t - 2w (v x t) + 2 v x (v x t)."""
+  t = pose_enc[..., :3]
+  q = pose_enc[..., 3:7] / pose_enc[..., 3:7].norm(dim=-1, keepdim=True)
+  v, w = q[..., :3], q[..., 3:]
+  vt = torch.cross(v, t, dim=-1)
+  return -(t - 2 * w * vt + 2 * torch.cross(v, vt, dim=-1))
+
+
 def camera_loss(pose_enc_list: list[torch.Tensor], gt_pose_enc: torch.Tensor, pose_mask: torch.Tensor,
                 cfg: LossConfig) -> dict[str, torch.Tensor]:
-  """pose_enc_list: n stages [B, T, 9]; gt [B, T, 9]; pose_mask [B, T] bool."""
+  """pose_enc_list: n stages [B, T, 9]; gt [B, T, 9]; pose_mask [B, T] bool.
+
+  cfg.target_centre: the last (target) frame's translation error is |centre(pred) - centre(gt)| per axis
+  instead of |t_pred - t_gt|. cfg.rotation_sign_invariant: per frame, the quaternion error is that of -q_pred
+  when its L1 sum is strictly smaller (q and -q are one rotation)."""
   n = len(pose_enc_list)
   t_sum = r_sum = fl_sum = torch.zeros(())
   for i, pred in enumerate(pose_enc_list):
     weight = cfg.camera_stage_gamma ** (n - 1 - i)
-    err = (pred.float() - gt_pose_enc).abs()
-    t_sum = t_sum + weight * masked_mean(_finite(err[..., :3]).clamp(max=100.0), pose_mask)
-    r_sum = r_sum + weight * masked_mean(_finite(err[..., 3:7]), pose_mask)
+    pred = pred.float()
+    err = (pred - gt_pose_enc).abs()
+    t_err, r_err = err[..., :3], err[..., 3:7]
+    if cfg.target_centre:
+      target = (camera_centre(pred[:, -1]) - camera_centre(gt_pose_enc[:, -1])).abs()
+      t_err = torch.cat([t_err[:, :-1], target[:, None]], dim=1)
+    if cfg.rotation_sign_invariant:
+      r_flip = (pred[..., 3:7] + gt_pose_enc[..., 3:7]).abs()
+      r_err = torch.where((r_flip.sum(-1) < r_err.sum(-1))[..., None], r_flip, r_err)
+    t_sum = t_sum + weight * masked_mean(_finite(t_err).clamp(max=100.0), pose_mask)
+    r_sum = r_sum + weight * masked_mean(_finite(r_err), pose_mask)
     fl_sum = fl_sum + weight * masked_mean(_finite(err[..., 7:]), pose_mask)
   out = {"camera_T": (t_sum / n).clamp(-100.0, 100.0), "camera_R": (r_sum / n).clamp(-100.0, 100.0),
          "camera_FL": (fl_sum / n).clamp(-100.0, 100.0)}

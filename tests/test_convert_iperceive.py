@@ -3,6 +3,7 @@ convert.from_torch), config (de)serialisation, and initialisation from VGGT (ipj
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -27,6 +28,7 @@ from ipjax.model.init import create, from_params, init_from_vggt
 from ipjax.model.iperceive import IPerceive
 
 TINY = IPerceiveConfig.tiny()
+SWITCHES = IPerceiveConfig.tiny(observed_read_text=True, target_grounding=True)  # configs/pretrain.py :tiny
 
 
 def numpy_sd(sd: dict) -> dict[str, np.ndarray]:
@@ -70,7 +72,7 @@ def run_cli(module, argv: list[str], capsys) -> tuple[int, str, str]:
 @pytest.mark.parametrize("cfg", [
     IPerceiveConfig(), TINY, IPerceiveConfig.tiny(fusion_query_heads=4, semantic_pool=2),
     IPerceiveConfig.tiny(fusion="linear", fusion_layers=(3,), vlm_layers=(35,)),
-    IPerceiveConfig.tiny(grounding_head=False, geometry=GeometryConfig.tiny(depth_head=False))])
+    IPerceiveConfig.tiny(grounding_head=False, geometry=GeometryConfig.tiny(depth_head=False)), SWITCHES])
 def test_config_round_trips_through_json(cfg):
   data = json.loads(json.dumps(to_dict(cfg)))
   back = from_dict(IPerceiveConfig, data)
@@ -95,13 +97,23 @@ def test_config_from_dict_rejects_unknown_fields_and_fills_defaults():
 
 @pytest.mark.parametrize("cfg", [TINY, IPerceiveConfig.tiny(fusion_query_heads=4),
                                  IPerceiveConfig.tiny(fusion="linear"),
-                                 IPerceiveConfig.tiny(mask_head=False, fusion_layers=(), vlm_layers=())])
+                                 IPerceiveConfig.tiny(mask_head=False, fusion_layers=(), vlm_layers=()),
+                                 SWITCHES])
 def test_key_table_is_the_reference_state_dict(cfg):
   maps, _ = key_maps(cfg)
   with torch.device("meta"):
     ref = IPerceiveReference(cfg)
   want = {k: tuple(v.shape) for k, v in ref.state_dict().items()}
   assert {m.torch_key: m.torch_shape for m in maps} == want
+  cue_keys = {k: v for k, v in want.items() if k.startswith("target_grounding_mlp.")}
+  if cfg.target_grounding:  # Linear(7, 2C) -> GELU -> Linear(2C, 2C), torch layout [out, in]
+    c2 = 2 * cfg.geometry.embed_dim
+    assert cue_keys == {"target_grounding_mlp.fc1.weight": (c2, 7), "target_grounding_mlp.fc1.bias": (c2,),
+                        "target_grounding_mlp.fc2.weight": (c2, c2), "target_grounding_mlp.fc2.bias": (c2,)}
+    flax_paths = {m.torch_key: m.flax_path for m in maps if m.torch_key in cue_keys}
+    assert flax_paths["target_grounding_mlp.fc2.weight"] == ("target_grounding_mlp", "fc2", "kernel")
+  else:
+    assert not cue_keys
 
 
 def test_full_size_layout_keeps_vggt_keys_and_names_the_new_parts():
@@ -202,6 +214,67 @@ def test_ipjax_to_torch_to_ipjax_is_bit_identical(tmp_path, flax_model, capsys):
     assert back[k].dtype == v.dtype and np.array_equal(back[k], v), k
   assert not np.any(params[("fusion", "gamma", "gamma")])  # the fresh model's gates are zero ...
   assert np.all(load_file(str(tmp_path / "w.safetensors"))["fusion.1.gamma"] == 0)  # ... named so in torch
+
+
+def tiny_kv(cfg: IPerceiveConfig, b: int, s: int, seed: int) -> dict[str, torch.Tensor]:
+  """VLM KV for the reference (padded image and text tokens), so the fusion and its switch run."""
+  g = torch.Generator().manual_seed(seed)
+  n, kvh, hd, t_img, t_txt = len(cfg.vlm_layers), cfg.vlm_kv_heads, cfg.vlm_head_dim, 8, 5
+  grid = torch.tensor([[2, 3]] * s).expand(b, s, 2)
+  return {"image_k": torch.randn(b, n, s, t_img, kvh, hd, generator=g),
+          "image_v": torch.randn(b, n, s, t_img, kvh, hd, generator=g),
+          "image_valid": torch.arange(t_img) < 6 + torch.zeros(b, s, 1, dtype=torch.long), "image_grid": grid,
+          "text_k": torch.randn(b, n, t_txt, kvh, hd, generator=g),
+          "text_v": torch.randn(b, n, t_txt, kvh, hd, generator=g),
+          "text_valid": torch.arange(t_txt) < 4 + torch.zeros(b, 1, dtype=torch.long)}
+
+
+def test_ipjax_to_torch_to_ipjax_with_the_switches_is_bit_identical(tmp_path, capsys):
+  """A model with observed_read_text and target_grounding (the pretrain recipes' :tiny and :smoke) exports,
+  loads strictly into the reference with its switches from the file's metadata, and imports back bit for
+  bit. (The ipjax model holds perturbed weights, so target_grounding_mlp.fc2 is non-zero.)"""
+  model = model_from_torch(SWITCHES, seed=2)
+  params = {k: np.asarray(v) for k, v in param_dict(model).items()}
+  assert np.any(params[("target_grounding_mlp", "fc2", "kernel")])
+  save_checkpoint(str(tmp_path / "ckpt"), params, SWITCHES)
+  assert run_cli(to_torch, [tmp_path / "ckpt", tmp_path / "w.safetensors"], capsys)[0] == 0
+  with safe_open(str(tmp_path / "w.safetensors"), framework="numpy") as f:
+    assert from_dict(IPerceiveConfig, json.loads(f.metadata()[METADATA_KEY])) == SWITCHES
+  exported = load_file(str(tmp_path / "w.safetensors"))
+  np.testing.assert_array_equal(exported["target_grounding_mlp.fc2.weight"],
+                                params[("target_grounding_mlp", "fc2", "kernel")].T)
+  assert run_cli(from_torch, [tmp_path / "w.safetensors", tmp_path / "back"], capsys)[0] == 0
+  back = load_params(str(tmp_path / "back"))
+  assert back.keys() == params.keys()
+  for k, v in params.items():
+    assert back[k].dtype == v.dtype and np.array_equal(back[k], v), k
+  with open(tmp_path / "back" / CONFIG_FILE) as f:
+    assert from_dict(IPerceiveConfig, json.load(f)) == SWITCHES
+  # The file runs in the reference like the weights it came from (both switches on, fusion KV given).
+  loaded = IPerceiveReference.from_file(tmp_path / "w.safetensors")
+  assert loaded.model_cfg == SWITCHES and loaded.target_grounding_mlp is not None
+  ref = IPerceiveReference(SWITCHES).eval()
+  ref.load_state_dict(perturbed_state_dict(SWITCHES, seed=2), strict=True)
+  images = torch.rand(1, 2, 3, 56, 70, generator=torch.Generator().manual_seed(0))
+  kv = tiny_kv(SWITCHES, 1, 2, seed=1)
+  with torch.no_grad():
+    a, b = loaded(images, None, kv), ref(images, None, kv)
+  for key in ("pose_enc", "depth", "world_points", "mask_logits"):
+    assert torch.equal(a[key], b[key]), key
+
+
+def test_reference_target_grounding_starts_as_the_camera_head_alone():
+  """A freshly built reference zeroes target_grounding_mlp's output layer (as the Flax model's zero fc2
+  kernel and zero bias), so at init the cue leaves the pose as the same weights without the switch give."""
+  torch.manual_seed(0)
+  ref = IPerceiveReference(SWITCHES).eval()
+  fc2 = ref.target_grounding_mlp.fc2
+  assert not fc2.weight.any() and not fc2.bias.any() and ref.target_grounding_mlp.fc1.weight.any()
+  plain = IPerceiveReference(dataclasses.replace(SWITCHES, target_grounding=False)).eval()
+  plain.load_state_dict({k: v for k, v in ref.state_dict().items() if k in plain.state_dict()}, strict=True)
+  images = torch.rand(2, 2, 3, 56, 56, generator=torch.Generator().manual_seed(3))
+  with torch.no_grad():
+    assert torch.equal(ref(images)["pose_enc"], plain(images)["pose_enc"])
 
 
 def test_from_torch_is_strict_with_one_line_errors(tmp_path, tiny_sd, capsys):

@@ -4,7 +4,9 @@ convert/torch_losses.py): float32, highest matmul precision, perturbed weights w
 Cases: 1 observed frame; 3 observed frames in a batch whose second sample has a padded frame; GQA with
 pooled semantic tokens on a grid the pool does not divide; the linear-fusion ablation. Every case has
 padded KV tokens (image tokens past the VLM grid, instruction tokens past the text length), and the
-VLM grids differ between frames, so the 2D positions of the image keys are exercised too.
+VLM grids differ between frames, so the 2D positions of the image keys are exercised too. Two more cases
+run the switches beyond the paper (observed frames read the instruction, the grounding cue on the target
+camera token) at two input sizes, and the losses run with their two switches.
 """
 
 from __future__ import annotations
@@ -21,10 +23,12 @@ import torch
 from convert import torch_losses as TL
 from convert.iperceive import key_maps
 from convert.mapping import flax_to_torch, torch_to_flax
+from convert import torch_iperceive as TI
 from convert.torch_iperceive import IPerceiveReference, perturbed_state_dict
 from ipjax import losses as L
 from ipjax.model.config import IPerceiveConfig
 from ipjax.model.init import from_params
+from ipjax.model import iperceive as I
 from ipjax.model.iperceive import IPerceive
 from tests.parity_utils import random_images, rel_l2
 
@@ -48,6 +52,7 @@ class Case:
 TINY = IPerceiveConfig.tiny()
 GQA = IPerceiveConfig.tiny(fusion_query_heads=4, semantic_pool=2)
 LINEAR = IPerceiveConfig.tiny(fusion="linear")
+SWITCHES = IPerceiveConfig.tiny(observed_read_text=True, target_grounding=True)
 CASES = {
     "one_frame": Case("one_frame", TINY, (84, 112), ((True,),), (((3, 4),),), (5,)),
     "three_frames_padded": Case("three_frames_padded", TINY, (84, 112),
@@ -57,6 +62,12 @@ CASES = {
                       (((3, 4), (2, 5)), ((3, 3), (0, 0))), (6, 3)),
     "linear": Case("linear", LINEAR, (84, 112), ((True, True), (True, False)),
                    (((3, 4), (2, 5)), ((3, 4), (0, 0))), (7, 2)),
+    # Both model switches (perturbed: target_grounding_mlp.fc2 and the fusion gates are non-zero), two sizes.
+    "switches_three_frames": Case("switches_three_frames", SWITCHES, (84, 112),
+                                  ((True, True, True), (True, True, False)),
+                                  (((3, 4), (3, 4), (2, 5)), ((3, 4), (2, 5), (0, 0))), (7, 4)),
+    "switches_other_size": Case("switches_other_size", SWITCHES, (98, 70), ((True, True), (True, False)),
+                                (((4, 3), (2, 5)), ((4, 2), (0, 0))), (6, 0)),
 }
 
 
@@ -171,6 +182,68 @@ def test_reference_fusion_and_padding_behave(results):
     assert rel_l2(alone["grounding"][k][0], want["grounding"][k][1][keep]) <= TOL, k
 
 
+def without_switch(cfg_off: IPerceiveConfig) -> IPerceiveReference:
+  """The reference of SWITCHES' perturbed weights under a config with a switch off (keys it lacks dropped)."""
+  sd = perturbed_state_dict(SWITCHES, seed=0)
+  ref = IPerceiveReference(cfg_off).eval()
+  ref.load_state_dict({k: v for k, v in sd.items() if k in ref.state_dict()}, strict=True)
+  return ref
+
+
+@pytest.mark.slow
+def test_switches_are_exercised(results):
+  """The parity of the switch cases means something: on the reference, turning either switch off changes
+  what it should (and, for target_grounding, only the camera outputs); the cue itself matches the Flax one."""
+  name = "switches_three_frames"
+  case = CASES[name]
+  (images, mask, kv), _, _, want = results(name)
+  inputs = torch_inputs(images, mask, kv)
+  with torch.no_grad():
+    no_cue = without_switch(dataclasses.replace(SWITCHES, target_grounding=False))(*inputs)
+    no_text = without_switch(dataclasses.replace(SWITCHES, observed_read_text=False))(*inputs)
+  assert rel_l2(no_cue["target_pose_enc"], want["target_pose_enc"]) > 1e-2
+  for k in ("depth", "world_points", "mask_logits"):  # the cue feeds the camera head alone
+    assert torch.equal(no_cue[k], want[k]), k
+  s = len(case.frames[0])
+  assert rel_l2(no_text["layers"][3][:, :s], want["layers"][3][:, :s]) > 1e-2  # observed frames read the text
+  assert rel_l2(no_text["depth"][:, :s], want["depth"][:, :s]) > 1e-3
+  # The cue [B, 7], JAX against torch on the reference's outputs.
+  g = {k: v.numpy() for k, v in want["grounding"].items()}
+  got = I.grounding_cue(g, want["world_points"].numpy(), mask, case.hw)
+  cue = TI.grounding_cue(want["grounding"], want["world_points"], torch.from_numpy(mask), case.hw)
+  assert cue.shape == (2, 7) and rel_l2(got, cue.numpy()) <= TOL
+  assert np.std(cue.numpy()) > 1e-2 and not cue.requires_grad
+
+
+def test_grounding_cue_is_gradient_stopped_and_padding_free():
+  """Both cues carry no gradient to the heads, and a padded frame (frame_mask False) does not enter them."""
+  rng = np.random.default_rng(0)
+  b, s, h, w, p = 2, 3, 3, 4, 14
+  g = {"heatmap": rng.normal(size=(b, s + 1, h, w)).astype(np.float32),
+       "visibility": rng.normal(size=(b, s + 1)).astype(np.float32),
+       "point": rng.uniform(0, 50, size=(b, s + 1, 2)).astype(np.float32)}
+  pts = rng.normal(scale=4.0, size=(b, s + 1, h * p, w * p, 3)).astype(np.float32)
+  mask = np.array([[True, True, True], [True, True, False]])
+  grads = jax.grad(lambda g, x: I.grounding_cue(g, x, mask, (h * p, w * p)).sum(), argnums=(0, 1))(g, pts)
+  assert all(not np.any(v) for v in jax.tree.leaves(grads))
+  t_g = {k: torch.from_numpy(v).requires_grad_(True) for k, v in g.items()}
+  t_pts = torch.from_numpy(pts).requires_grad_(True)
+  cue = TI.grounding_cue(t_g, t_pts, torch.from_numpy(mask), (h * p, w * p))
+  assert not cue.requires_grad
+  assert rel_l2(I.grounding_cue(g, pts, mask, (h * p, w * p)), cue.numpy()) <= TOL
+  junk = {k: v.copy() for k, v in g.items()}
+  junk_pts = pts.copy()
+  for frame in ((1, 2), (slice(None), s)):  # sample 1's padded frame, and the target frame of both samples
+    junk["heatmap"][frame] += 5.0
+    junk["visibility"][frame] += 5.0
+    junk["point"][frame] += 7.0
+    junk_pts[frame] *= -3.0
+  again = TI.grounding_cue({k: torch.from_numpy(v) for k, v in junk.items()}, torch.from_numpy(junk_pts),
+                           torch.from_numpy(mask), (h * p, w * p))
+  assert torch.allclose(again, cue, rtol=0, atol=1e-6)
+  assert np.allclose(I.grounding_cue(junk, junk_pts, mask, (h * p, w * p)), cue.numpy(), rtol=0, atol=1e-6)
+
+
 # ----------------------------------------------------------------------------------------------- losses
 
 
@@ -206,17 +279,32 @@ def loss_outputs(want: dict) -> dict:
   return {k: want[k] for k in keys}
 
 
+LOSS_SWITCHES = L.LossConfig(target_centre=True, rotation_sign_invariant=True)
+
+
+def flip_quaternions(pose_enc: np.ndarray, seed: int) -> np.ndarray:
+  """Ground truth with about half its quaternions negated (the same rotations), so that a sign-invariant R
+  term takes the flipped branch there and the plain one elsewhere."""
+  flip = np.random.default_rng(seed).random(pose_enc.shape[:-1]) < 0.5
+  out = pose_enc.copy()
+  out[..., 3:7] = np.where(flip[..., None], -out[..., 3:7], out[..., 3:7])
+  return out
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("sparse_depth", [False, True])
-def test_loss_terms_match_reference(results, sparse_depth):
+@pytest.mark.parametrize("sparse_depth,cfg", [(False, L.LossConfig()), (True, L.LossConfig()),
+                                               (False, LOSS_SWITCHES)])
+def test_loss_terms_match_reference(results, sparse_depth, cfg):
   """Each loss term, JAX against torch, on the same outputs (the reference's) and targets. With sparse
-  depth fewer than 1000 pixels are valid, so the quantile filter's other branch runs."""
+  depth fewer than 1000 pixels are valid, so the quantile filter's other branch runs; with the camera
+  loss's switches on, half the ground-truth quaternions are negated."""
   _, _, _, want = results("three_frames_padded")
   patch = TINY.geometry.patch_size
   batch = loss_batch(want, seed=7, patch=patch)
   if sparse_depth:
     batch["depth_mask"] &= np.random.default_rng(8).random(batch["depth_mask"].shape) < 0.01
-  cfg = L.LossConfig()
+  if cfg.rotation_sign_invariant:
+    batch["pose_enc"] = flip_quaternions(batch["pose_enc"], seed=9)
   outputs = loss_outputs(want)
   t_total, t_metrics = TL.total_loss(outputs, {k: torch.from_numpy(v) for k, v in batch.items()}, cfg, patch)
   j_outputs = jax.tree.map(lambda v: jnp.asarray(v.numpy()), outputs)
@@ -233,6 +321,45 @@ def test_loss_terms_match_reference(results, sparse_depth):
   for k in ("mask", "mask_bce", "heatmap", "visibility", "coord"):
     assert float(t_none[k]) == 0.0 and float(j_none[k]) == 0.0, k
   assert rel_l2(j_none["total"], t_none["total"].numpy()) <= TOL
+
+
+@pytest.mark.parametrize("target_centre", [False, True])
+@pytest.mark.parametrize("sign_invariant", [False, True])
+def test_camera_loss_switches_match_reference(target_centre, sign_invariant):
+  """camera_loss with each combination of its two switches, JAX against torch (cheap: random encodings),
+  and each switch changes the term it names (and no other)."""
+  rng = np.random.default_rng(11)
+  b, t, n = 3, 4, 4
+  gt = rng.normal(size=(b, t, 9)).astype(np.float32)
+  gt[..., :3] *= 3.0
+  preds = [(gt + rng.normal(scale=0.5, size=gt.shape)).astype(np.float32) for _ in range(n)]
+  gt = flip_quaternions(gt, seed=12)
+  mask = np.array([[True] * t, [True, True, False, True], [True, False, False, True]])
+  cfg = L.LossConfig(target_centre=target_centre, rotation_sign_invariant=sign_invariant)
+  got = jax.jit(functools.partial(L.camera_loss, cfg=cfg))(preds, gt, mask)
+  t_preds, t_gt, t_mask = [torch.from_numpy(p) for p in preds], torch.from_numpy(gt), torch.from_numpy(mask)
+  want = TL.camera_loss(t_preds, t_gt, t_mask, cfg)
+  assert set(got) == set(want) == {"camera", "camera_T", "camera_R", "camera_FL"}
+  errors = {k: rel_l2(got[k], want[k].numpy()) for k in want}
+  assert max(errors.values()) <= TOL, errors
+  plain = TL.camera_loss(t_preds, t_gt, t_mask, L.LossConfig())
+  for key, on in (("camera_T", target_centre), ("camera_R", sign_invariant)):
+    assert (abs(float(want[key] - plain[key])) > 1e-3) == on, key
+  assert torch.equal(want["camera_FL"], plain["camera_FL"])
+
+
+def test_camera_centre_matches_the_rotation_matrix():
+  """The torch centre (conjugate-quaternion rotation) is -R^T t with R from ipjax.geometry.quat_to_mat,
+  for unnormalised quaternions of either sign."""
+  from ipjax import geometry
+  rng = np.random.default_rng(13)
+  enc = rng.normal(size=(5, 9)).astype(np.float32)
+  rot = np.asarray(geometry.quat_to_mat(enc[:, 3:7]), np.float64)
+  want = -np.einsum("nji,nj->ni", rot, enc[:, :3].astype(np.float64))
+  got = TL.camera_centre(torch.from_numpy(enc)).numpy()
+  assert rel_l2(got, want) <= TOL
+  assert np.allclose(TL.camera_centre(torch.from_numpy(np.concatenate(
+      [enc[:, :3], -enc[:, 3:7], enc[:, 7:]], axis=1))).numpy(), got, atol=1e-5)
 
 
 # ----------------------------------------------------------------------------------------------- gradients
