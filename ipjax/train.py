@@ -645,7 +645,13 @@ def train(config, workdir: str) -> dict:
         os.kill(os.getpid(), signal.SIGTERM)
       if step in nan_at:
         batch = {**batch, "images": np.full(batch["images"].shape, np.nan, np.float32)}
+      if step == start_step and is_main:  # the first call compiles: minutes on a CPU, silent otherwise
+        bar.write("compiling the train step (XLA's 'Very slow compile?' alarm, if printed, is only a timer)")
+        t_compile = time.perf_counter()
       state, m = run.train_step(state, run.frozen, device_batch(run, batch))
+      if step == start_step and is_main:
+        jax.block_until_ready(m)
+        bar.write(f"compiled and ran the first step in {time.perf_counter() - t_compile:.0f} s")
       window.append(m)
       if float(m["finite"]) == 0.0:
         bad_in_a_row += 1

@@ -118,3 +118,38 @@ def test_8_devices_2x2x2_match_1_device():
   assert_8_devices_match_1("from tests.test_train import smoke_config", 'smoke_config(**{"data.batch_size": 4})',
                            3, ("fusion.q_proj.kernel", "aggregator.frame_blocks.mlp.fc1.kernel",
                                "camera_head.pose_branch.fc2.bias"), "aggregator.frame_blocks.mlp.fc1.kernel")
+
+
+def test_builtin_data_is_found_from_another_directory_by_its_paths(tmp_path, monkeypatch):
+  """The built-in parts live where the config's paths say, relative to the working directory (README
+  "Train"): run from elsewhere with the paths pointing at the existing data, nothing is regenerated."""
+  config = smoke_config()
+  T.ensure_builtin_data(config)  # made (or found) from the repository root
+  moved = smoke_config()
+  moved.synthetic.dir = os.path.join(ROOT, moved.synthetic.dir)
+  moved.vlm.path = os.path.join(ROOT, moved.vlm.path)
+  moved.data.sources = [{**s, "path": os.path.join(ROOT, s["path"]), "kv": os.path.join(ROOT, s["kv"])}
+                        for s in moved.data.sources]
+  monkeypatch.chdir(tmp_path)
+
+  def fail(*_, **__):
+    raise AssertionError("regenerated data that exists")
+
+  from ipjax import precompute
+  from ipjax.data import synthetic
+  monkeypatch.setattr(synthetic, "main", fail)
+  monkeypatch.setattr("ipjax.vlm.tiny.write_tiny", fail)
+  real_precompute = precompute.main
+  calls = []
+  monkeypatch.setattr(precompute, "main", lambda argv: calls.append(argv) or real_precompute(argv))
+  T.ensure_builtin_data(moved)
+  assert [a[a.index("--out") + 1] for a in calls] == [moved.data.sources[0]["kv"]]  # it finds all done
+  assert not os.listdir(tmp_path)  # nothing written where it runs
+
+
+def test_epoch_schedule_counts_the_train_split():
+  config = smoke_config()
+  T.ensure_builtin_data(config)
+  from ipjax.data import records
+  n = len(records.open_split(config.synthetic.dir, "train"))
+  assert T._split_count(config.synthetic.dir, "train") == n > 0
