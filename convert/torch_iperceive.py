@@ -28,9 +28,10 @@ target_pose_enc [B, 9], depth [B, S+1, H, W, 1], depth_conf, world_points [B, S+
 world_points_conf, grounding {heatmap [B, S+1, h, w], visibility [B, S+1], point [B, S+1, 2]},
 mask_logits [B, S+1, H, W], layers {layer: [B, S+1, P, 2C]}, frame_mask [B, S+1].
 
-Two switches beyond the paper (IPerceiveConfig): `observed_read_text`, the observed frames' semantic tokens
+Three switches beyond the paper (IPerceiveConfig): `observed_read_text`, the observed frames' semantic tokens
 read the instruction after their image KV, through the same fusion layer; `target_grounding`, the target
-frame's camera token gets an MLP of the grounding cue (`grounding_cue`) before the camera head.
+frame's camera token gets an MLP of the grounding cue (`grounding_cue`) before the camera head;
+`target_aim`, the target camera is turned to look at the start frame's grounded point (`aim_target`).
 
 Everything runs in float32, written from the architecture as the Flax docstrings state it (not by
 translating the Flax code line by line), so that the parity tests compare two implementations.
@@ -251,31 +252,89 @@ class MaskHead(nn.Module):
     return x.permute(0, 1, 2, 4, 3, 5).reshape(B, S, h * p, w * p)
 
 
-def grounding_cue(grounding: Mapping[str, torch.Tensor], world_points: torch.Tensor, frame_mask: torch.Tensor,
-                  hw: tuple[int, int]) -> torch.Tensor:
-  """The grounding heads' answer about the target, [B, 7], detached (the pose reads it as an input).
+def grounded_points(grounding: Mapping[str, torch.Tensor], world_points: torch.Tensor,
+                    frame_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+  """Per observed frame s of S: the heatmap-weighted 3D point p_s [B, S, 3] and its visibility v_s [B, S].
 
-  grounding over >= S frames (heatmap [B, *, h, w], visibility [B, *], point [B, *, 2] px); world_points
-  [B, *, H, W, 3]; frame_mask [B, S] the observed frames; hw = (H, W). Of the S observed frames:
-    p_s   = sum over patches of softmax(heatmap_s) * (frame s's points averaged over each patch, each
-            coordinate clipped to +-10)
-    v_s   = sigmoid(visibility_s) * frame_mask_s
-    cue   = [sum_s v_s p_s / (sum_s v_s + 1e-6), max_s v_s, (point_0 / (W, H) - 0.5) * v_0, v_0].
+    p_s = sum over patches of softmax(heatmap_s) * (frame s's points averaged over each patch, each
+          coordinate clipped to +-10);   v_s = sigmoid(visibility_s) * frame_mask_s
+  grounding over >= S frames (heatmap [B, *, h, w], visibility [B, *]); world_points [B, *, H, W, 3].
   """
   S = frame_mask.shape[1]
   heat = grounding["heatmap"][:, :S].float()
   B, _, h, w = heat.shape
-  H, W = hw
   probs = heat.flatten(-2).softmax(dim=-1)  # [B, S, h*w]
   pts = world_points[:, :S].float()
   ph, pw = pts.shape[2] // h, pts.shape[3] // w
   per_patch = pts.reshape(B, S, h, ph, w, pw, 3).mean(dim=(3, 5)).clamp(-POINT_CLIP, POINT_CLIP)
   target_3d = (probs[..., None] * per_patch.reshape(B, S, h * w, 3)).sum(2)  # [B, S, 3]
   vis = grounding["visibility"][:, :S].float().sigmoid() * frame_mask.float()  # [B, S]
+  return target_3d, vis
+
+
+def grounding_cue(grounding: Mapping[str, torch.Tensor], world_points: torch.Tensor, frame_mask: torch.Tensor,
+                  hw: tuple[int, int]) -> torch.Tensor:
+  """The grounding heads' answer about the target, [B, 7], detached (the pose reads it as an input):
+  [sum_s v_s p_s / (sum_s v_s + 1e-6), max_s v_s, (point_0 / (W, H) - 0.5) * v_0, v_0] with p_s, v_s from
+  `grounded_points`, point [B, *, 2] px, frame_mask [B, S] the observed frames, hw = (H, W)."""
+  H, W = hw
+  target_3d, vis = grounded_points(grounding, world_points, frame_mask)
   point_3d = (vis[..., None] * target_3d).sum(1) / (vis.sum(1, keepdim=True) + 1e-6)
   start = grounding["point"][:, 0].float() / torch.tensor([float(W), float(H)]) - 0.5  # [B, 2] in [-.5, .5]
   v0 = vis[:, :1]
   return torch.cat([point_3d, vis.max(dim=1, keepdim=True).values, start * v0, v0], dim=-1).detach()
+
+
+AIM_VISIBILITY = 0.5
+
+
+def _quat_xyzw_to_rot(q: torch.Tensor) -> torch.Tensor:
+  """Unit-normalised XYZW quaternions [..., 4] -> rotation matrices [..., 3, 3] (Hamilton convention)."""
+  x, y, z, w = (q / q.norm(dim=-1, keepdim=True)).unbind(-1)
+  return torch.stack([
+      torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+      torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+      torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
+def _rot_to_quat_xyzw(r: torch.Tensor) -> torch.Tensor:
+  """Rotation matrices [..., 3, 3] -> XYZW quaternions with w >= 0: per matrix, the read-off whose squared
+  component (from the diagonal) is largest."""
+  tr = r[..., 0, 0] + r[..., 1, 1] + r[..., 2, 2]
+  sq = torch.stack([1 + 2 * r[..., 0, 0] - tr, 1 + 2 * r[..., 1, 1] - tr, 1 + 2 * r[..., 2, 2] - tr, 1 + tr], -1)
+  k = sq.argmax(-1, keepdim=True)  # 4 q_k^2 is sq[k]; divide the others by 4 q_k
+  qk = 0.5 * sq.gather(-1, k).clamp(min=1e-12).sqrt()
+  off = {  # 4 q_k q_j for the other j, by k
+      0: lambda: (r[..., 1, 0] + r[..., 0, 1], r[..., 0, 2] + r[..., 2, 0], r[..., 2, 1] - r[..., 1, 2]),
+      1: lambda: (r[..., 1, 0] + r[..., 0, 1], r[..., 1, 2] + r[..., 2, 1], r[..., 0, 2] - r[..., 2, 0]),
+      2: lambda: (r[..., 0, 2] + r[..., 2, 0], r[..., 1, 2] + r[..., 2, 1], r[..., 1, 0] - r[..., 0, 1]),
+      3: lambda: (r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1])}
+  order = {0: (0, 1, 2, 3), 1: (1, 0, 2, 3), 2: (2, 0, 1, 3), 3: (3, 0, 1, 2)}  # k first, then the others
+  cands = []
+  for kk in range(4):
+    vals = [qk[..., 0]] + [o / (4 * qk[..., 0]) for o in off[kk]()]
+    q = torch.zeros(r.shape[:-2] + (4,), dtype=r.dtype)
+    for slot, v in zip(order[kk], vals):
+      q[..., slot] = v
+    cands.append(q)
+  q = torch.stack(cands, -2).gather(-2, k[..., None].expand(*k.shape[:-1], 1, 4))[..., 0, :]
+  return torch.where(q[..., 3:] < 0, -q, q)
+
+
+def aim_target(pose_enc: torch.Tensor, point: torch.Tensor, vis: torch.Tensor) -> torch.Tensor:
+  """pose_enc [B, S+1, 9] with the target's camera (last) turned about its centre to look at point [B, 3]
+  where vis [B] > 0.5: z = unit(point - C), x = unit(y_old x z), y = z x x, t = -R C (cfg.target_aim)."""
+  enc = pose_enc[:, -1].float()
+  rot = _quat_xyzw_to_rot(enc[:, 3:7])  # world-to-camera
+  centre = -(rot.transpose(-1, -2) @ enc[:, :3, None])[..., 0]
+  unit = lambda v: v / v.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+  z = unit(point.detach() - centre)
+  x = unit(torch.cross(rot[:, 1], z, dim=-1))
+  new_rot = torch.stack([x, torch.cross(z, x, dim=-1), z], dim=-2)
+  aimed = torch.cat([-(new_rot @ centre[..., None])[..., 0], _rot_to_quat_xyzw(new_rot), enc[:, 7:9]], -1)
+  out = pose_enc.clone()
+  out[:, -1] = torch.where(vis.detach()[:, None] > AIM_VISIBILITY, aimed, enc).to(pose_enc.dtype)
+  return out
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -420,6 +479,9 @@ class IPerceiveReference(VGGTReference):
         camera_in = last.clone()
         camera_in[:, S, 0] = last[:, S, 0] + self.target_grounding_mlp(cue)
       poses = self.camera_head(camera_in, full_mask)
+      if self.model_cfg.target_aim:  # the start frame's grounded point
+        target_3d, vis = grounded_points(out["grounding"], out["world_points"], frame_mask)
+        poses = [aim_target(p, target_3d[:, 0], vis[:, 0]) for p in poses]
       out.update(pose_enc_list=poses, pose_enc=poses[-1], target_pose_enc=poses[-1][:, -1])
     return out
 

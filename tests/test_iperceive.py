@@ -170,3 +170,38 @@ def test_target_grounding_starts_as_a_no_op_and_then_steers_the_target_pose(inpu
   # The cue enters the camera head only (whose trunk then spreads it across frames); the dense heads
   # read the aggregator, untouched.
   np.testing.assert_array_equal(np.asarray(c["depth"]), np.asarray(b["depth"]))
+
+
+def test_target_aim_turns_only_the_target_camera_toward_the_start_frames_grounded_point(inputs):
+  """`target_aim`: same weights, same everything but the target's rotation (and so its t); where the start
+  frame's visibility passes AIM_VISIBILITY the target camera's optical axis runs through that frame's
+  grounded point (every refinement step), where it does not the pose is the camera head's."""
+  from ipjax import geometry
+  from ipjax.model.iperceive import AIM_VISIBILITY, grounded_points
+  images, mask, kv = inputs
+  plain = create(lambda r: IPerceive(IPerceiveConfig.tiny(), rngs=r), seed=3)
+  aimed = create(lambda r: IPerceive(IPerceiveConfig.tiny(target_aim=True), rngs=r), seed=3)
+  for m in (plain, aimed):  # sample 0's frames look visible, sample 1's not (a visibility logit of +-6)
+    vis_w = m.grounding_head.visibility.kernel
+    vis_w.set_value(jax.numpy.zeros_like(vis_w[...]))
+    m.grounding_head.visibility.bias.set_value(jax.numpy.asarray([6.0]))
+  a, b = FORWARD(plain, images, mask, kv), FORWARD(aimed, images, mask, kv)
+  for m in (plain, aimed):
+    m.grounding_head.visibility.bias.set_value(jax.numpy.asarray([-6.0]))
+  np.testing.assert_array_equal(np.asarray(FORWARD(plain, images, mask, kv)["pose_enc"]),
+                                np.asarray(FORWARD(aimed, images, mask, kv)["pose_enc"]))  # nothing seen: no aim
+  for k in ("depth", "world_points"):
+    np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
+  np.testing.assert_array_equal(np.asarray(a["pose_enc"])[:, :-1], np.asarray(b["pose_enc"])[:, :-1])
+  point, vis = (np.asarray(x) for x in grounded_points(b["grounding"], b["world_points"], mask))
+  on = vis[:, 0] > AIM_VISIBILITY
+  assert on.all()
+  for it, (pa, pb) in enumerate(zip(a["pose_enc_list"], b["pose_enc_list"])):
+    ta, tb = np.asarray(pa)[:, -1].astype(np.float64), np.asarray(pb)[:, -1].astype(np.float64)
+    wa, _ = geometry.pose_encoding_to_extri_intri(ta, (H, W))
+    wb, _ = geometry.pose_encoding_to_extri_intri(tb, (H, W))
+    np.testing.assert_allclose(geometry.camera_centers(wb), geometry.camera_centers(wa), atol=1e-4)
+    cam = geometry.transform_points(wb, point[:, 0, None].astype(np.float64))[:, 0]
+    assert np.allclose(cam[on, :2], 0, atol=1e-4) and np.all(cam[on, 2] > 0), it
+  with pytest.raises(ValueError, match="target_aim needs"):
+    IPerceiveConfig.tiny(target_aim=True, grounding_head=False)

@@ -52,7 +52,7 @@ class Case:
 TINY = IPerceiveConfig.tiny()
 GQA = IPerceiveConfig.tiny(fusion_query_heads=4, semantic_pool=2)
 LINEAR = IPerceiveConfig.tiny(fusion="linear")
-SWITCHES = IPerceiveConfig.tiny(observed_read_text=True, target_grounding=True)
+SWITCHES = IPerceiveConfig.tiny(observed_read_text=True, target_grounding=True, target_aim=True)
 CASES = {
     "one_frame": Case("one_frame", TINY, (84, 112), ((True,),), (((3, 4),),), (5,)),
     "three_frames_padded": Case("three_frames_padded", TINY, (84, 112),
@@ -62,7 +62,7 @@ CASES = {
                       (((3, 4), (2, 5)), ((3, 3), (0, 0))), (6, 3)),
     "linear": Case("linear", LINEAR, (84, 112), ((True, True), (True, False)),
                    (((3, 4), (2, 5)), ((3, 4), (0, 0))), (7, 2)),
-    # Both model switches (perturbed: target_grounding_mlp.fc2 and the fusion gates are non-zero), two sizes.
+    # The three model switches (perturbed: target_grounding_mlp.fc2 and the fusion gates are non-zero), two sizes.
     "switches_three_frames": Case("switches_three_frames", SWITCHES, (84, 112),
                                   ((True, True, True), (True, True, False)),
                                   (((3, 4), (3, 4), (2, 5)), ((3, 4), (2, 5), (0, 0))), (7, 4)),
@@ -242,6 +242,39 @@ def test_grounding_cue_is_gradient_stopped_and_padding_free():
                            torch.from_numpy(mask), (h * p, w * p))
   assert torch.allclose(again, cue, rtol=0, atol=1e-6)
   assert np.allclose(I.grounding_cue(junk, junk_pts, mask, (h * p, w * p)), cue.numpy(), rtol=0, atol=1e-6)
+
+
+def test_target_aim_matches_reference_and_looks_at_the_point():
+  """`target_aim` (JAX and torch, written apart): only the target's camera turns, about its own centre, to put
+  the point on its optical axis, only where the start frame sees the target; values and the gradient to the
+  pose encodings agree, and none reaches the point or the visibility."""
+  rng = np.random.default_rng(3)
+  b, s = 6, 3
+  rot = rng.normal(size=(b, s + 1, 4))
+  pose = np.concatenate([rng.normal(size=(b, s + 1, 3)), rot, rng.uniform(0.5, 1.2, (b, s + 1, 2))], -1)
+  pose = pose.astype(np.float32)
+  point = rng.normal(scale=2.0, size=(b, 3)).astype(np.float32)
+  vis = np.array([0.9, 0.2, 0.7, 0.51, 0.3, 0.99], np.float32)
+  got = np.asarray(I.aim_target(jnp.asarray(pose), jnp.asarray(point), jnp.asarray(vis)))
+  t_pose = torch.from_numpy(pose).requires_grad_(True)
+  t_point, t_vis = torch.from_numpy(point).requires_grad_(True), torch.from_numpy(vis).requires_grad_(True)
+  ref = TI.aim_target(t_pose, t_point, t_vis)
+  assert rel_l2(got, ref.detach().numpy()) <= TOL
+  on = vis > I.AIM_VISIBILITY
+  assert np.array_equal(got[~on], pose[~on]) and np.array_equal(got[:, :-1], pose[:, :-1])
+  from ipjax import geometry
+  w2c, _ = geometry.pose_encoding_to_extri_intri(got[:, -1].astype(np.float64), (48, 64))
+  old, _ = geometry.pose_encoding_to_extri_intri(pose[:, -1].astype(np.float64), (48, 64))
+  in_cam = geometry.transform_points(w2c, point[:, None].astype(np.float64))[:, 0]  # [B, 3] camera frame
+  assert np.allclose(in_cam[on, :2], 0, atol=1e-4) and np.all(in_cam[on, 2] > 0)
+  assert np.allclose(geometry.camera_centers(w2c), geometry.camera_centers(old), atol=1e-4)
+  weights = rng.normal(size=got.shape).astype(np.float32)
+  g = jax.grad(lambda p_, x_, v_: (I.aim_target(p_, x_, v_) * weights).sum(), argnums=(0, 1, 2))(
+      jnp.asarray(pose), jnp.asarray(point), jnp.asarray(vis))
+  (ref * torch.from_numpy(weights)).sum().backward()
+  assert rel_l2(np.asarray(g[0]), t_pose.grad.numpy()) <= GRAD_TOL
+  assert not np.any(np.asarray(g[1])) and not np.any(np.asarray(g[2]))
+  assert t_point.grad is None or not t_point.grad.any()
 
 
 # ----------------------------------------------------------------------------------------------- losses

@@ -8,7 +8,7 @@ import pytest
 
 from ipjax.learning_toy import ToyConfig, train_and_measure
 
-SWITCHES = dict(observed_read_text=True, target_grounding=True)  # configs/pretrain.py:tiny's
+SWITCHES = dict(observed_read_text=True, target_grounding=True)  # :tiny's but target_aim, which would aim the camera itself
 
 
 @pytest.mark.slow

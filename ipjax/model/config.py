@@ -115,6 +115,11 @@ class IPerceiveConfig:
   # visibility), its visibility, and the start frame's 2D point. Gradient-stopped: the grounding and
   # point heads learn from their own losses; the pose reads them as inputs.
   target_grounding: bool = False
+  # The target camera is turned about its own centre to look at that same grounded 3D point (the point
+  # head's, weighted by the heatmap) when the grounding heads see the target in some observed frame
+  # (visibility > 0.5): the view templates all look at the object, and a small model regresses where
+  # to stand far sooner than where to look. Rotation gradients then reach the pose through its centre.
+  target_aim: bool = False
 
   def __post_init__(self):
     if len(self.fusion_layers) != len(self.vlm_layers):
@@ -127,6 +132,8 @@ class IPerceiveConfig:
       raise ValueError(f"fusion_query_heads {self.query_heads} must be a multiple of vlm_kv_heads {self.vlm_kv_heads}")
     if self.target_grounding and not (self.grounding_head and self.geometry.point_head and self.geometry.camera_head):
       raise ValueError("target_grounding needs the grounding head, the point head and the camera head")
+    if self.target_aim and not (self.grounding_head and self.geometry.point_head and self.geometry.camera_head):
+      raise ValueError("target_aim needs the grounding head, the point head and the camera head")
     if self.vlm_head_dim % 4 or self.semantic_pool < 1:
       raise ValueError("vlm_head_dim must be divisible by 4 and semantic_pool >= 1")
 

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from ipjax import geometry
 from ipjax.model.aggregator import Aggregator
 from ipjax.model.camera_head import CameraHead
 from ipjax.model.config import IPerceiveConfig
@@ -80,13 +81,12 @@ def stacked_fusion(cfg: IPerceiveConfig, dtype, attention_impl: str, rngs: nnx.R
   return make(rngs)
 
 
-def grounding_cue(grounding: dict, world_points: Array, frame_mask: Array, hw: tuple[int, int]) -> Array:
-  """What the grounding heads say about the target, as the target camera token's input `[B, 7]`.
+def grounded_points(grounding: dict, world_points: Array, frame_mask: Array) -> tuple[Array, Array]:
+  """Where the grounding heads put the target in each observed frame: `(point_3d [B, S, 3], vis [B, S])`.
 
-  Per observed frame, the heatmap's softmax over patches weights the predicted 3D points (the point
-  head's, start-camera frame, scene-scale units; averaged per patch) into one point; frames are averaged
-  by their visibility probability. Then that visibility (the largest over frames), and the start frame's
-  soft-argmax point (normalised to [-0.5, 0.5]) with its visibility. Gradient-stopped (config docstring).
+  The heatmap's softmax over patches weights the predicted 3D points (the point head's, start-camera
+  frame, scene-scale units; averaged per patch) into one point; vis is the visibility probability
+  (0 on padded frames).
   """
   s = frame_mask.shape[1]
   heat = grounding["heatmap"][:, :s].astype(jnp.float32)  # [B, S, h, w]
@@ -97,11 +97,34 @@ def grounding_cue(grounding: dict, world_points: Array, frame_mask: Array, hw: t
   pts = jnp.clip(pts.reshape(b, s, h, ph, w, pw, 3).mean((3, 5)).reshape(b, s, h * w, 3), -10.0, 10.0)
   point_3d = jnp.einsum("bsp,bspc->bsc", probs, pts)
   vis = jax.nn.sigmoid(grounding["visibility"][:, :s].astype(jnp.float32)) * frame_mask
+  return point_3d, vis
+
+
+def grounding_cue(grounding: dict, world_points: Array, frame_mask: Array, hw: tuple[int, int]) -> Array:
+  """What the grounding heads say about the target, as the target camera token's input `[B, 7]`.
+
+  The per-frame grounded points (`grounded_points`) averaged by their frames' visibility, that
+  visibility (the largest over frames), and the start frame's soft-argmax point (normalised to
+  [-0.5, 0.5]) with its visibility. Gradient-stopped (config docstring).
+  """
+  point_3d, vis = grounded_points(grounding, world_points, frame_mask)
   weights = vis / (vis.sum(1, keepdims=True) + 1e-6)
   start_xy = grounding["point"][:, 0].astype(jnp.float32) / jnp.asarray([hw[1], hw[0]], jnp.float32) - 0.5
   cue = jnp.concatenate([(weights[..., None] * point_3d).sum(1), vis.max(1, keepdims=True),
                          start_xy * vis[:, :1], vis[:, :1]], axis=-1)
   return jax.lax.stop_gradient(cue)
+
+
+AIM_VISIBILITY = 0.5  # the start frame's visibility above which `target_aim` turns the target camera
+
+
+def aim_target(pose_enc: Array, point: Array, vis: Array) -> Array:
+  """`pose_enc [B, S+1, 9]` with the target's camera (last) turned to look at `point [B, 3]` where
+  `vis [B]` exceeds AIM_VISIBILITY (IPerceiveConfig.target_aim)."""
+  target = pose_enc[:, -1].astype(jnp.float32)
+  aimed = geometry.aim_pose_encoding(target, jax.lax.stop_gradient(point))
+  target = jnp.where(jax.lax.stop_gradient(vis)[:, None] > AIM_VISIBILITY, aimed, target)
+  return pose_enc.at[:, -1].set(target.astype(pose_enc.dtype))
 
 
 class IPerceive(nnx.Module):
@@ -241,5 +264,8 @@ class IPerceive(nnx.Module):
         cue = grounding_cue(out["grounding"], out["world_points"], frame_mask, hw)
         camera_in = last.at[:, s, 0].add(self.target_grounding_mlp(cue).astype(last.dtype))
       poses = self.camera_head(camera_in, full_mask)
+      if cfg.target_aim:  # the start frame's grounded point: its 3D points need no relative pose
+        point_3d, vis = grounded_points(out["grounding"], out["world_points"], frame_mask)
+        poses = [aim_target(p, point_3d[:, 0], vis[:, 0]) for p in poses]
       out.update(pose_enc_list=poses, pose_enc=poses[-1], target_pose_enc=poses[-1][:, -1])
     return out
