@@ -72,9 +72,13 @@ def run_rung(name: str, overrides: list[str], steps: int, workdir: str) -> dict:
     resolved = json.load(f)
   source = resolved["data"]["sources"][0]
   eval_dir = os.path.join(run_dir, "eval")
+  # With the instruction first the stored frames' KV holds each case's own words: the other-instruction
+  # control then needs the VLM to re-encode (ipjax.evaluate says so); the oracles' KV is swapped as stored.
+  words_in_frames = resolved["vlm"].get("prompt_order") == "instruction_first" and not resolved.get("oracle_kv")
+  kv_args = ["--vlm", resolved["vlm"]["path"]] if words_in_frames else ["--kv", source["kv"]]
   t0 = time.perf_counter()
   subprocess.run([sys.executable, "-m", "ipjax.evaluate", "--checkpoint", os.path.join(run_dir, "model"),
-                  "--kv", source["kv"], "--data", source["path"], "--split", "test", "--baseline", "start",
+                  *kv_args, "--data", source["path"], "--split", "test", "--baseline", "start",
                   "--other-instruction", "--out", eval_dir, "--quiet", "--plots", "0"], check=True,
                  stdout=subprocess.DEVNULL)
   eval_s = time.perf_counter() - t0

@@ -41,6 +41,9 @@ def base_config() -> ml_collections.ConfigDict:
   c.vlm = ml_collections.ConfigDict(dict(
       path="", tiny_if_missing=False, layers=(8, 15, 23, 35), threads=1,
       max_tokens=256, min_tokens=64,  # image policy (ipjax/vlm/image_policy.py)
+      # The prompt (ipjax/vlm/hf_kv.py): "frames_first" (the paper's) or "instruction_first" (the frames' KV
+      # then depends on the words); the KV precompute, the VLM in the loop and inference all use it.
+      prompt_order="frames_first",
       # The VLM inside the train step (post-training, ipjax/vlm/inloop.py) instead of stored KV.
       in_loop=False,
       checkpoint="",             # base weights as an Orbax dir (`python -m convert.qwen3vl`); "": from `path`

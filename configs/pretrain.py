@@ -29,14 +29,15 @@ def get_config(arg: str | None = None):
   if variant not in ("tiny", "smoke"):
     raise ValueError(f"unknown variant {variant!r}: use '', tiny or smoke")
 
-  # The paper's architecture and losses, with four switches on (README "The recipe in miniature" has their
+  # The paper's architecture and losses, with five switches on (README "The recipe in miniature" has their
   # ablation): observed frames also read the instruction, the target camera token reads the grounding
-  # heads' answer, the target's translation loss is on its camera centre, and the rotation loss does not
-  # tell q from -q (targets behind the start camera).
+  # heads' answer, the target camera looks at the start frame's grounded point when it sees the target,
+  # the target's translation loss is on its camera centre, and the rotation loss does not tell q from -q
+  # (targets behind the start camera).
   c.model.size = "tiny"
   c.model.dtype = "float32"
   c.model.remat = "none"
-  switches = dict(observed_read_text=True, target_grounding=True)
+  switches = dict(observed_read_text=True, target_grounding=True, target_aim=True)
   c.model.iperceive = dict(fusion_layers=(0, 2), vlm_layers=(8, 35), **switches)
   c.loss.target_centre = True
   c.loss.rotation_sign_invariant = True
@@ -93,4 +94,9 @@ def get_config(arg: str | None = None):
   c.geometry_standin = standin_section(c, variant)
   c.vlm_standin = vlm_standin_config(variant)
   c.vlm_standin.out = f"data/vlm_standin_{variant}"
+  # The main command puts the instruction before the frames, so the frames' KV can say which object the words
+  # mean (README "The recipe in miniature"); the smoke variant keeps the paper's order. The stand-in trains on
+  # the prompt its KV is stored from.
+  c.vlm.prompt_order = "instruction_first" if variant == "tiny" else "frames_first"
+  c.vlm_standin.prompt_order = c.vlm.prompt_order
   return c

@@ -27,6 +27,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.answer_box = False  # state bbox_2d too (an entry then takes ~48 tokens instead of ~25)
   c.max_answer_tokens = 64  # header + 2 point-only entries of ~25 tokens + <|im_end|>
   c.kv_layers = (8, 35)  # the main command's fused layers (the KV probe reads these)
+  # The instruction before the frames (ipjax/vlm/hf_kv.py), so that the frames' KV can depend on the words,
+  # and a token-level grounding loss on that KV (weight; 0: answers only): with the paper's order the frames'
+  # KV cannot say which object is meant, and answers alone (150 steps) did not teach the KV to mark it.
+  c.prompt_order = "instruction_first"
+  c.token_loss = 1.0
   c.limit = 0  # samples per split (0: all)
   c.eval_splits = ("val", "test")
   # Samples per held-out split in the report (0: all): greedy decoding without a KV cache costs a full

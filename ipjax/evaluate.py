@@ -108,6 +108,13 @@ class OtherInstruction:
     self.model, self.label = model, f"{model.label}, another case's instruction"
     self.includes_vlm = model.includes_vlm
     self.source = records.open_split(data_dir, split)
+    from ipjax.precompute import PROMPT_VERSIONS
+    stored = model.kv.manifest if model.kv is not None else {}
+    if stored.get("prompt") == PROMPT_VERSIONS["instruction_first"] and not stored.get("oracle"):
+      raise EvalError("--other-instruction: the --kv was stored with the instruction before the frames, so the "
+                      "frames' KV holds each case's own words and swapping the instruction's KV changes only "
+                      "half of what the words reach; give --vlm instead (the VLM re-encodes every case with "
+                      "the other instruction)")
     if len(self.source) < 2:
       raise EvalError(f"--other-instruction needs 2 or more cases in split {split!r}")
     self.index = {self.source.sample_id(i): i for i in range(len(self.source))}

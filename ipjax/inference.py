@@ -127,6 +127,7 @@ class InferenceSettings:
   vlm_min_tokens: int = 64  # and its floor
   max_frames: int | None = None  # observed frames in training (evaluation's default); None: all
   max_text_tokens: int = 64  # longest instruction in training (longer samples were skipped); paper: 64
+  prompt_order: str = "frames_first"  # the VLM prompt of the KV the model was trained on (hf_kv.PROMPT_ORDERS)
   source: str = "defaults"  # where they were read from (informational)
 
   def to_json(self) -> dict:
@@ -165,7 +166,7 @@ def read_settings(checkpoint_dir: str) -> InferenceSettings:
                              vlm_min_tokens=int(vlm.get("min_tokens", d.vlm_min_tokens)),
                              max_frames=data.get("max_frames", d.max_frames),
                              max_text_tokens=int(data.get("max_text_tokens", d.max_text_tokens)),
-                             source=trainer)
+                             prompt_order=vlm.get("prompt_order", d.prompt_order), source=trainer)
   return InferenceSettings()
 
 
@@ -416,7 +417,7 @@ class Predictor:
     t0 = time.perf_counter()
     self._say(f"VLM keys and values of {sum(s.num_observed for s in samples)} frames and the instruction ...")
     outs = hf_kv.extract_kv(self.vlm, [(s.observed_images(), s.instruction_json()) for s in samples],
-                            self.cfg.vlm_layers, storage_bf16=True)
+                            self.cfg.vlm_layers, storage_bf16=True, order=self.settings.prompt_order)
     seconds = time.perf_counter() - t0
     self._say(f"VLM keys and values: {seconds:.1f} s")
     return [SampleKV(layers=o.layers, image_k=o.image_k, image_v=o.image_v, image_grid=o.image_grid,

@@ -4,6 +4,7 @@
       [--device cpu|cuda|cuda:N] [--dtype fp32|bf16 (default: fp32 on CPU, bf16 on CUDA)]
       [--batch-size K] [--shard-size N]
       [--host-index i --host-count n --worker-index j --worker-count m] [--max-vlm-tokens 256]
+      [--prompt-order frames_first|instruction_first]
 
 For every sample of the chosen splits: the observed frames (start, context; never the target) and the
 instruction JSON go through the VLM as one prompt (ipjax.vlm.hf_kv); keys after `k_norm` (before
@@ -39,6 +40,8 @@ import numpy as np
 
 DEFAULT_LAYERS = (8, 15, 23, 35)
 PROMPT_VERSION = "qwen3vl-user-turn-frames-then-instruction-v1"
+PROMPT_VERSIONS = {"frames_first": PROMPT_VERSION,
+                   "instruction_first": "qwen3vl-user-turn-instruction-then-frames-v1"}  # hf_kv.PROMPT_ORDERS
 EXIT_INTERRUPTED = 143
 # When the VLM forward fails on this many samples in a row before any passes (or on all, if fewer), the
 # fault is the setup (device, model, layers), not the samples: the job stops with exit 2.
@@ -248,28 +251,29 @@ def _batches(items: list[Item], batch_size: int) -> list[list[Item]]:
   return [items[k:k + batch_size] for k in range(0, len(items), batch_size)]
 
 
-def _prepare(vlm, batch: list[Item]):
+def _prepare(vlm, batch: list[Item], order: str):
   """Processor outputs for a batch (CPU work, run on the loader thread), or None if the processor fails."""
   from ipjax.vlm import hf_kv
   try:
-    return hf_kv.prepare_inputs(vlm, [(it.frames, it.instruction) for it in batch])
+    return hf_kv.prepare_inputs(vlm, [(it.frames, it.instruction) for it in batch], order)
   except Exception:  # noqa: BLE001 -- _extract redoes it sample by sample and reports the culprit
     return None
 
 
-def _extract(vlm, batch: list[Item], layers, report, inputs=None) -> list[tuple[Item, object]]:
+def _extract(vlm, batch: list[Item], layers, report, order: str, inputs=None) -> list[tuple[Item, object]]:
   """KV for a batch; a failing batch is retried sample by sample so only the bad sample is dropped."""
   from ipjax.data import kv_store
   from ipjax.vlm import hf_kv
   try:
     if inputs is None and len(batch) > 1:
       raise RuntimeError("the processor failed on this batch")
-    outs = hf_kv.extract_kv(vlm, [(it.frames, it.instruction) for it in batch], layers, inputs=inputs)
+    outs = hf_kv.extract_kv(vlm, [(it.frames, it.instruction) for it in batch], layers, inputs=inputs,
+                            order=order)
   except hf_kv.PolicyMismatch as e:
     raise FatalError(str(e)) from None
   except Exception as e:  # noqa: BLE001 -- a sample the processor or model rejects must not stop the job
     if len(batch) > 1:
-      return [r for it in batch for r in _extract(vlm, [it], layers, report)]
+      return [r for it in batch for r in _extract(vlm, [it], layers, report, order)]
     report(batch[0].sample_id, f"{FORWARD_FAILED}: {type(e).__name__}: {e}")
     return []
   good = []
@@ -324,7 +328,7 @@ def run(args: argparse.Namespace, log=print) -> Summary:
     raise FatalError(f"--layers {args.layers}: the VLM has {vlm.num_layers} decoder layers "
                      f"(0..{vlm.num_layers - 1})")
 
-  extra = {"prompt": PROMPT_VERSION, "compute_dtype": dtype,
+  extra = {"prompt": PROMPT_VERSIONS[args.prompt_order], "compute_dtype": dtype,
            "vlm_config": _config_digest(args.vlm), "vlm_num_layers": vlm.num_layers}
   want = {"layers": list(layers), "kv_heads": vlm.kv_heads, "head_dim": vlm.head_dim,
           "image_policy": vlm.policy.describe(), **extra}
@@ -378,7 +382,7 @@ def run(args: argparse.Namespace, log=print) -> Summary:
         items.append(load_item(src, split, i, vlm))
       except SampleError as e:
         report(e.sample_id, str(e))
-    return [(batch, _prepare(vlm, batch)) for batch in _batches(items, args.batch_size)]
+    return [(batch, _prepare(vlm, batch, args.prompt_order)) for batch in _batches(items, args.batch_size)]
 
   window = max(args.batch_size * 4, 1)
   chunks = [todo[k:k + window] for k in range(0, len(todo), window)]
@@ -393,7 +397,7 @@ def run(args: argparse.Namespace, log=print) -> Summary:
         bar.update(len(chunks[k]) - sum(len(b) for b, _ in batches))  # the bad ones
         for batch, inputs in batches:
           forwards["tried"] += len(batch)
-          for it, kv in _extract(vlm, batch, layers, report, inputs):
+          for it, kv in _extract(vlm, batch, layers, report, args.prompt_order, inputs):
             sink.write(it.sample_id, kv)
             written_before += 1
           check_systematic()
@@ -474,6 +478,9 @@ def build_parser() -> argparse.ArgumentParser:
   ap.add_argument("--host-count", type=int, default=1)
   ap.add_argument("--worker-index", type=int, default=0, help="worker on this host")
   ap.add_argument("--worker-count", type=int, default=1, help="workers per host")
+  ap.add_argument("--prompt-order", default="frames_first", choices=sorted(PROMPT_VERSIONS),
+                  help="frames then instruction (the paper's), or the instruction first so that the frames' KV "
+                       "depends on the words (a recipe switch; ipjax.vlm.hf_kv)")
   ap.add_argument("--max-vlm-tokens", type=int, default=256, help="image policy: token budget per frame")
   ap.add_argument("--min-vlm-tokens", type=int, default=64, help="image policy: token floor per frame")
   ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")

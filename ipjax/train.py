@@ -163,7 +163,8 @@ def ensure_builtin_data(config) -> None:
       rc = precompute.main(["--vlm", vlm.path, "--data", source["path"], "--out", kv_dir,
                             "--layers", ",".join(map(str, vlm.layers)), "--dtype", "fp32",
                             "--threads", str(vlm.threads), "--max-vlm-tokens", str(vlm.max_tokens),
-                            "--min-vlm-tokens", str(vlm.min_tokens), "--quiet"])
+                            "--min-vlm-tokens", str(vlm.min_tokens), "--quiet",
+                            "--prompt-order", vlm.get("prompt_order", "frames_first")])
       if rc:
         raise TrainingError(f"KV precompute for {source['path']} failed (exit {rc})")
   if oracle:
@@ -207,7 +208,8 @@ def data_config(config) -> dict:
   d = dict(config.data)
   if in_loop(config):
     d.update(load_kv=False, vlm_path=config.vlm.path, vlm_max_tokens=config.vlm.max_tokens,
-             vlm_min_tokens=config.vlm.min_tokens, vlm_max_seq_len=config.vlm.max_seq_len)
+             vlm_min_tokens=config.vlm.min_tokens, vlm_max_seq_len=config.vlm.max_seq_len,
+             vlm_prompt_order=config.vlm.get("prompt_order", "frames_first"))
   return d
 
 

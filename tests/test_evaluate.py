@@ -215,6 +215,24 @@ def test_other_instruction_control_swaps_in_the_instruction_half_the_split_away(
   assert "I-Perceive (ipjax), another case's instruction" in table and "I-Perceive (ipjax) |" in table
 
 
+def test_other_instruction_refuses_kv_stored_with_the_instruction_first(dirs, tmp_path):
+  """With the instruction before the frames the stored frames' KV holds the case's own words, so the control
+  cannot be made by swapping the instruction's KV: it says to give --vlm."""
+  import shutil
+
+  from ipjax.precompute import PROMPT_VERSIONS
+  kv = str(tmp_path / "kv_instruction_first")
+  shutil.copytree(dirs["kv"], kv)
+  path = os.path.join(kv, "kv_manifest.json")
+  with open(path) as f:
+    manifest = json.load(f)
+  with open(path, "w") as f:
+    json.dump({**manifest, "prompt": PROMPT_VERSIONS["instruction_first"]}, f)
+  model = evaluate.ModelMethod(H.shared_predictor(dirs["ckpt"], dirs["vlm"]), kv_dir=kv)
+  with pytest.raises(evaluate.EvalError, match="give --vlm instead"):
+    evaluate.OtherInstruction(model, dirs["data"], "test")
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--out", "x"], "nothing to evaluate"),
     (["--baseline", "start", "--other-instruction", "--out", "x"], "--other-instruction needs --checkpoint"),

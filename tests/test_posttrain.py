@@ -87,7 +87,8 @@ def test_in_loop_kv_equals_the_precomputed_kv():
 
   base, _, cfg = cq.import_hf(TINY_VLM)
   vlm = from_params(lambda r: q.Qwen3VL(cfg, kv_layers=tuple(c.vlm.layers), rngs=r), base)
-  kv = jax.jit(inloop.vlm_kv)(vlm, {k: v for k, v in batch.items() if k.startswith("vlm_")})
+  run_vlm = jax.jit(inloop.vlm_kv)
+  kv = run_vlm(vlm, {k: v for k, v in batch.items() if k.startswith("vlm_")})
   kv = {k: np.asarray(v) for k, v in kv.items()}
   for key in ("kv_image_mask", "kv_image_grid", "kv_text_mask"):
     np.testing.assert_array_equal(kv[key], stored[key])
@@ -112,6 +113,23 @@ def test_in_loop_kv_equals_the_precomputed_kv():
       assert rel(kv["kv_" + name][r, :, :n, :ti], getattr(ref, name)) <= 1e-5
     for name in ("text_k", "text_v"):
       assert rel(kv["kv_" + name][r, :, :tt], getattr(ref, name)) <= 1e-5
+
+  # The instruction-first prompt (vlm.prompt_order): in the loop as in the precompute job, and the frames'
+  # KV now depends on the words while the instruction's no longer depends on the frames.
+  with make_loader({**vlm_data, "vlm_prompt_order": "instruction_first"}, "val") as loader:
+    first = next(loader)
+  kv_first = {k: np.asarray(v) for k, v in run_vlm(vlm, {k: v for k, v in first.items()
+                                                           if k.startswith("vlm_")}).items()}
+  for r in range(len(first["index"])):
+    sample = split.get(int(first["index"][r]))
+    ref = hf_kv.extract_kv(ref_vlm, [(sample.observed_images(), sample.instruction_json())],
+                           tuple(c.vlm.layers), storage_bf16=False, order="instruction_first")[0]
+    n, ti, tt = sample.num_observed, ref.image_k.shape[2], ref.text_k.shape[1]
+    for name in ("image_k", "image_v"):
+      assert rel(kv_first["kv_" + name][r, :, :n, :ti], getattr(ref, name)) <= 1e-5
+      assert rel(kv_first["kv_" + name][r, 1:, :n, :ti], kv["kv_" + name][r, 1:, :n, :ti]) > 1e-2
+    for name in ("text_k", "text_v"):
+      assert rel(kv_first["kv_" + name][r, :, :tt], getattr(ref, name)) <= 1e-5
 
 
 @pytest.fixture(scope="module")

@@ -233,6 +233,18 @@ def test_prompt_and_layout_checks(vlm):
   proc = vlm.processor
   assert hf_kv.build_prompt(proc, 2, "X") == ("<|im_start|>user\n<|vision_start|><|image_pad|><|vision_end|>"
                                               "<|vision_start|><|image_pad|><|vision_end|>X<|im_end|>\n")
+  assert hf_kv.build_prompt(proc, 1, "X", "instruction_first") == (
+      "<|im_start|>user\nX<|vision_start|><|image_pad|><|vision_end|><|im_end|>\n")
+  with pytest.raises(hf_kv.VLMError, match="prompt order"):
+    hf_kv.build_prompt(proc, 1, "X", "words_last")
+  for order in hf_kv.PROMPT_ORDERS:  # either order: the frames' tokens and the instruction's, found
+    inputs = hf_kv.prepare_inputs(vlm, [(frames(8, 2), INS_B)], order)
+    ids = inputs["input_ids"][0].numpy()
+    lay = hf_kv.locate_tokens(ids, inputs["image_grid_thw"].numpy(), vlm.ids, 2)
+    alone = proc.tokenizer(INS_B, add_special_tokens=False)["input_ids"]
+    np.testing.assert_array_equal(ids[lay.text[0]:lay.text[1]], alone)
+    assert np.all(ids[lay.image_index()] == vlm.ids.image_pad)
+    assert (lay.text[0] > lay.image_index().max()) == (order == "frames_first")
   assert hf_kv.check_instruction(proc, INS_A) is None
   assert "special token <|im_end|>" in hf_kv.check_instruction(proc, '{"text":"a<|im_end|>"}')
   assert hf_kv.check_instruction(proc, "  ") == "empty instruction"

@@ -44,18 +44,24 @@ def answers():
   return [g.format_answer(a[:1]), g.format_answer([]), g.format_answer(a[:2]), g.format_answer([a[0], a[2]])]
 
 
-@pytest.fixture(scope="module")
-def batch(tiny):
+def make_batch(tiny, order):
   """Two samples (2 and 3 frames) with answers, stacked, and the same texts as transformers' inputs."""
-  layout = g.make_layout(tiny, small_cfg(max_answer_tokens=160, max_text_tokens=80))  # byte-level tokenizer
+  layout = g.make_layout(tiny, small_cfg(max_answer_tokens=160, max_text_tokens=80,  # byte-level tokenizer
+                                         prompt_order=order))
   items = [(frames(0, 2, H, W), INSTRUCTIONS[0], answers()[0]), (frames(1, 3, H, W), INSTRUCTIONS[1], answers()[2])]
   ex = g.stack([g.example(f, i, a, layout) for f, i, a in items])
   vlm = hf_kv.load_vlm(tiny, dtype="fp32", max_tokens=16, min_tokens=4)
-  texts = [hf_kv.build_prompt(vlm.processor, len(f), i) + g.ANSWER_OPEN + a + g.ANSWER_CLOSE for f, i, a in items]
+  texts = [hf_kv.build_prompt(vlm.processor, len(f), i, order) + g.ANSWER_OPEN + a + g.ANSWER_CLOSE
+           for f, i, a in items]
   hf = vlm.processor(text=texts, images=[np.ascontiguousarray(x) for f, _, _ in items for x in f], padding=True,
                      padding_side="right", return_tensors="pt", size=vlm.policy.processor_size(),
                      input_data_format="channels_last")
   return ex, hf, layout
+
+
+@pytest.fixture(scope="module")
+def batch(tiny):
+  return make_batch(tiny, "frames_first")
 
 
 def hf_model(path):
@@ -67,8 +73,9 @@ def flax_model(path):
   return module, {k: jnp.asarray(v) for k, v in params.items()}
 
 
-def test_flax_lm_loss_equals_transformers_loss(tiny, batch):
-  ex, hf, _ = batch
+@pytest.mark.parametrize("order", ["frames_first", "instruction_first"])
+def test_flax_lm_loss_equals_transformers_loss(tiny, batch, order):
+  ex, hf, _ = batch if order == "frames_first" else make_batch(tiny, order)
   n = hf["input_ids"].shape[1]
   # The same tokens: the prompt of hf_kv.build_prompt, then the assistant turn.
   for r in range(2):
@@ -93,19 +100,34 @@ def test_flax_lm_loss_equals_transformers_loss(tiny, batch):
 
 @pytest.mark.slow  # compiles the 36-layer training step (~1-2 min on a loaded CPU core)
 def test_steps_reduce_the_loss_and_the_export_matches_in_transformers(tiny, batch, tmp_path):
-  ex, hf, _ = batch
+  """Steps on the answer loss plus the token loss (the instruction first; a read-out of the last KV layer's
+  image K and V, at log 2 when it starts at zero) reduce both; the export, without the read-out, gives
+  transformers the same logits."""
+  ex, hf, _ = make_batch(tiny, "instruction_first")
+  ex = dict(ex, token_target=np.zeros(ex["vlm_image_mask"].shape, np.float32))
+  ex["token_target"][:, 0, :3] = 1.0  # the first frame's first three tokens "show the target"
   module, params = flax_model(tiny)
+  with open(os.path.join(tiny, "config.json")) as f:
+    cfg_dict = json.load(f)
+  params = {**params, **{k: jnp.asarray(v) for k, v in g.init_probe(cfg_dict).items()}}
   cfg = small_cfg(lr=3e-3, warmup_steps=1, steps=6)
   tx, _ = g.optimizer(cfg, cfg.steps)
-  step = g.make_step(module, tx)
+  step = g.make_step(module, tx, token_weight=1.0)
   state = tx.init(params)
-  losses = []
+  losses, lm, tok = [], [], []
   for _ in range(cfg.steps):
     params, state, m = step(params, state, ex)
     losses.append(float(m["loss"]))
+    lm.append(float(m["lm"]))
+    tok.append(float(m["token"]))
+  np.testing.assert_allclose(tok[0], np.log(2.0), rtol=1e-5)
+  np.testing.assert_allclose(losses[0], lm[0] + tok[0], rtol=1e-5)
   assert losses[-1] < 0.9 * losses[0] and all(b < a for a, b in zip(losses, losses[1:])), losses
-  with open(os.path.join(tiny, "config.json")) as f:
-    cfg_dict = json.load(f)
+  # The read-out starts at zero, so at first only it moves (the VLM's token gradient is zero): the token loss
+  # falls slowly but every step.
+  assert lm[-1] < 0.9 * lm[0] and all(b < a for a, b in zip(tok, tok[1:])), (lm, tok)
+  params, probe = g.split_probe(params)
+  assert set(probe) == {g.PROBE + "w", g.PROBE + "b"}
   out = str(tmp_path / "hf")
   g.export(params, cfg_dict, tiny, out)
   logits = np.asarray(jax.jit(lambda p, b: g.lm_logits(module.merge(p), b))(params, ex))
@@ -182,11 +204,25 @@ def test_standin_builds_is_cached_and_precompute_reads_it(tmp_path, capsys):
     rep = json.load(f)
   assert set(rep["splits"]) == {"val", "test"} and rep["splits"]["val"]["samples"] == 2
   assert 0.0 <= rep["splits"]["test"]["point_in_box_chance_random"] <= 1.0
+  assert 0.0 <= rep["splits"]["val"]["token_auc"] <= 1.0  # the smoke config's token loss is on
   mtime = os.path.getmtime(os.path.join(out, "model.safetensors"))
   g.ensure_vlm_standin(cfg, data, out, progress=False)  # cached: nothing to do
   assert os.path.getmtime(os.path.join(out, "model.safetensors")) == mtime
+  assert g.done(out, small_cfg(steps=1, answer_box=True, max_answer_tokens=72, out="elsewhere"))
+  assert not g.done(out, small_cfg(steps=2, answer_box=True, max_answer_tokens=72))  # another recipe: rebuilt
   kv = str(tmp_path / "kv")
   assert precompute.main(["--vlm", out, "--data", data, "--out", kv, "--quiet", "--threads", "1", "--layers", "8,35",
                           "--max-vlm-tokens", "16", "--min-vlm-tokens", "4"]) == 0
   with open(os.path.join(kv, "kv_manifest.json")) as f:
     assert json.load(f)["layers"] == [8, 35]
+
+
+
+def test_token_targets_mark_the_tokens_over_the_target_and_auc_counts_pairs():
+  """token_targets is the image oracle's marker on the frame's token grid (row-major, padded to S x Ti)."""
+  masks = np.zeros((2, H, W), bool)
+  masks[0, 40:60, 100:128] = True  # grid 3 x 4: rows 32-63 are token row 1, columns 96-127 token column 3
+  t = g.token_targets(masks, np.array([[3, 4], [3, 4]]), max_frames=3, max_tokens=12)
+  assert t.shape == (3, 12) and t[0].nonzero()[0].tolist() == [7] and not t[1:].any()
+  assert g.roc_auc(np.array([0.1, 0.9, 0.4, 0.8]), np.array([0, 1, 0, 1])) == 1.0
+  assert g.roc_auc(np.array([0.5, 0.5, 0.2]), np.array([0, 1, 1])) == 0.25

@@ -152,6 +152,7 @@ class DataConfig:
   vlm_max_tokens: int = 256  # the VLM image policy (as `ipjax.precompute --max-vlm-tokens`)
   vlm_min_tokens: int = 64
   vlm_max_seq_len: int = 0  # 0: S * (Ti + 2) + Tt + 16
+  vlm_prompt_order: str = "frames_first"  # ipjax.vlm.hf_kv.PROMPT_ORDERS
 
   def __post_init__(self):
     if not self.sources:
@@ -181,7 +182,7 @@ class DataConfig:
     return VLMInputSpec(path=self.vlm_path, max_frames=self.max_frames,
                         max_image_tokens=self.max_image_tokens, max_text_tokens=self.max_text_tokens,
                         max_tokens=self.vlm_max_tokens, min_tokens=self.vlm_min_tokens,
-                        max_seq_len=self.vlm_max_seq_len)
+                        max_seq_len=self.vlm_max_seq_len, prompt_order=self.vlm_prompt_order)
 
   @classmethod
   def from_any(cls, config) -> "DataConfig":

@@ -159,7 +159,8 @@ def make_layout(vlm_path: str, cfg) -> Layout:
   prompt = cfg.max_frames * (cfg.max_image_tokens + 2) + cfg.max_text_tokens + 16
   spec = VLMInputSpec(path=vlm_path, max_frames=cfg.max_frames, max_image_tokens=cfg.max_image_tokens,
                       max_text_tokens=cfg.max_text_tokens, max_tokens=cfg.max_tokens, min_tokens=cfg.min_tokens,
-                      max_seq_len=prompt + cfg.max_answer_tokens)
+                      max_seq_len=prompt + cfg.max_answer_tokens,
+                      prompt_order=cfg.get("prompt_order", "frames_first"))
   return Layout(spec, cfg.max_answer_tokens)
 
 
@@ -222,16 +223,85 @@ def lm_logits(vlm, batch: Mapping[str, jax.Array]) -> jax.Array:
   return jnp.einsum("bld,vd->blv", hidden.astype(jnp.float32), emb.astype(jnp.float32))
 
 
-def lm_loss(vlm, batch: Mapping[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
+def lm_loss(vlm, batch: Mapping[str, jax.Array], logits: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
   """Mean next-token cross-entropy over `loss_mask` (as transformers' loss with labels -100 elsewhere),
-  and the number of scored tokens."""
-  logits = lm_logits(vlm, batch)[:, :-1]
+  and the number of scored tokens. logits: `lm_logits(vlm, batch)` when already computed."""
+  logits = (lm_logits(vlm, batch) if logits is None else logits)[:, :-1]
   target = batch["vlm_input_ids"][:, 1:]
   m = batch["loss_mask"][:, :-1].astype(jnp.float32)
   logp = jax.nn.log_softmax(logits, axis=-1)
   nll = -jnp.take_along_axis(logp, target[..., None], axis=-1)[..., 0]
   n = m.sum()
   return (nll * m).sum() / jnp.maximum(n, 1.0), n
+
+
+# Token grounding (cfg.token_loss > 0): a linear read-out of the image tokens' stored K and V at the last
+# KV layer learns, with the VLM, whether each token shows the instruction's target. With the instruction
+# first in the prompt this teaches the frames' KV (what the fusion reads) to mark the target, as a real
+# Qwen3-VL's image tokens carry what the query picked out; the read-out is not exported.
+PROBE = "token_probe."
+
+
+def init_probe(cfg_dict: Mapping) -> dict[str, np.ndarray]:
+  text = cfg_dict["text_config"]
+  dim = 2 * int(text["num_key_value_heads"]) * int(text.get("head_dim") or text["hidden_size"] // text["num_attention_heads"])
+  return {PROBE + "w": np.zeros((dim,), np.float32), PROBE + "b": np.zeros((), np.float32)}
+
+
+def split_probe(params: Mapping[str, jax.Array]) -> tuple[dict, dict]:
+  """(the VLM's params, the read-out's) of one flat dict."""
+  return ({k: v for k, v in params.items() if not k.startswith(PROBE)},
+          {k: v for k, v in params.items() if k.startswith(PROBE)})
+
+
+def token_targets(masks: np.ndarray, grid: np.ndarray, max_frames: int, max_tokens: int) -> np.ndarray:
+  """float32 [S, Ti]: 1 where VLM token (row-major on the frame's h x w grid) covers a target pixel of that
+  observed frame's mask (`masks` bool [F, H, W]), as the image oracle marks tokens (ipjax/oracle_kv.py)."""
+  from ipjax.oracle_kv import token_target_marker
+  out = np.zeros((max_frames, max_tokens), np.float32)
+  for i, m in enumerate(masks[:max_frames]):
+    h, w = (int(x) for x in grid[i])
+    out[i, :h * w] = token_target_marker(m[None].astype(np.int32), 1, (h, w))[0]
+  return out
+
+
+def token_logits(out: Mapping[str, jax.Array], batch: Mapping[str, jax.Array], probe: Mapping[str, jax.Array]
+                 ) -> jax.Array:
+  """float32 [B, S, Ti]: the read-out of each image token's K and V at the last KV layer (`out` of the Flax
+  Qwen3-VL: k, v `[L, B, seq, kv_heads, head_dim]`)."""
+  k, v = out["k"][-1].astype(jnp.float32), out["v"][-1].astype(jnp.float32)
+  b, seq = k.shape[:2]
+  feats = jnp.concatenate([k.reshape(b, seq, -1), v.reshape(b, seq, -1)], axis=-1)
+  idx = batch["vlm_image_index"]  # [B, S, Ti]
+  g = jnp.take_along_axis(feats, idx.reshape(b, -1)[..., None], axis=1).reshape(idx.shape + (feats.shape[-1],))
+  return g @ probe[PROBE + "w"] + probe[PROBE + "b"]
+
+
+def token_loss(logits: jax.Array, batch: Mapping[str, jax.Array]) -> jax.Array:
+  """Class-balanced BCE over the real image tokens: the mean over target tokens and over the others,
+  averaged (a target covers few tokens)."""
+  y = batch["token_target"]
+  m = batch["vlm_image_mask"].astype(jnp.float32)
+  pos, neg = m * y, m * (1 - y)
+  bce_pos, bce_neg = -jax.nn.log_sigmoid(logits), -jax.nn.log_sigmoid(-logits)
+  return 0.5 * ((bce_pos * pos).sum() / jnp.maximum(pos.sum(), 1.0) + (bce_neg * neg).sum() / jnp.maximum(neg.sum(), 1.0))
+
+
+def standin_loss(params: Mapping[str, jax.Array], module, batch: Mapping[str, jax.Array], token_weight: float
+                 ) -> tuple[jax.Array, dict]:
+  """lm_loss + token_weight * token_loss (one forward), and its parts."""
+  from ipjax.vlm.inloop import model_batch
+  vlm_p, probe = split_probe(params)
+  vlm = module.merge(vlm_p)
+  if not token_weight:
+    lm, n = lm_loss(vlm, batch)
+    return lm, {"lm": lm, "tokens": n}
+  out = vlm(model_batch(batch), return_hidden=True)
+  emb = vlm.language_model.embed_tokens.embedding[...]
+  logits = jnp.einsum("bld,vd->blv", out["hidden"].astype(jnp.float32), emb.astype(jnp.float32))
+  lm, n = lm_loss(vlm, batch, logits)
+  tok = token_loss(token_logits(out, batch, probe), batch)
+  return lm + token_weight * tok, {"lm": lm, "token": tok, "tokens": n}
 
 
 # ============================================================================ data
@@ -263,6 +333,8 @@ def load_split(data_dir: str, split: str, layout: Layout, max_entries: int, box:
     ans = [g for g in sample_answer(s) if g.frame <= len(frames)]
     said = [g if box else dataclasses.replace(g, box=None) for g in ans[:max_entries]]
     x = inloop.sample_inputs(frames, s.instruction_json(), layout.spec)
+    x["token_target"] = token_targets(target_masks(s), x["vlm_image_grid"], layout.spec.max_frames,
+                                      layout.spec.max_image_tokens)
     ex.append(with_answer(x, format_answer(said), layout))
     pr.append(with_answer(x, None, layout))
     answers.append(ans)
@@ -300,16 +372,14 @@ def optimizer(cfg, steps: int):
   return make_train_optimizer(o, steps)
 
 
-def make_step(module, tx) -> Callable:
+def make_step(module, tx, token_weight: float = 0.0) -> Callable:
   @jax.jit
   def step(params, opt_state, batch):
-    def loss_fn(p):
-      return lm_loss(module.merge(p), batch)
-
-    (loss, n), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    (loss, parts), grads = jax.value_and_grad(
+        lambda p: standin_loss(p, module, batch, token_weight), has_aux=True)(params)
     updates, opt_state = tx.update(grads, opt_state, params)
     params = jax.tree.map(lambda a, u: a + u, params, updates)
-    return params, opt_state, {"loss": loss, "tokens": n, "grad_norm": _global_norm(grads)}
+    return params, opt_state, {"loss": loss, **parts, "grad_norm": _global_norm(grads)}
 
   return step
 
@@ -325,7 +395,7 @@ def train(module, params: dict, data: Split, cfg, metrics_path: str | None = Non
   tx, schedule = optimizer(cfg, cfg.steps)
   params = {k: jnp.asarray(v) for k, v in params.items()}
   opt_state = tx.init(params)
-  step = make_step(module, tx)
+  step = make_step(module, tx, float(cfg.get("token_loss", 0.0)))
   rng = np.random.default_rng(cfg.seed)
   n = len(data.answers)
   rows, t0 = [], time.time()
@@ -341,7 +411,8 @@ def train(module, params: dict, data: Split, cfg, metrics_path: str | None = Non
       batch = {k: v[idx] for k, v in data.examples.items()}
       params, opt_state, m = step(params, opt_state, batch)
       if (i + 1) % cfg.log_every == 0 or i + 1 == cfg.steps or i == 0:
-        row = {"step": i + 1, "loss": float(m["loss"]), "grad_norm": float(m["grad_norm"]),
+        row = {"step": i + 1, "loss": float(m["loss"]), "lm_loss": float(m["lm"]),
+               **({"token_loss": float(m["token"])} if "token" in m else {}), "grad_norm": float(m["grad_norm"]),
                "lr": float(schedule(i)), "tokens": int(m["tokens"]), "time_s": round(time.time() - t0, 2)}
         rows.append(row)
         bar.set_postfix(loss=f"{row['loss']:.3f}")
@@ -486,8 +557,9 @@ def instruction_kv_features(module, params, prompts: Mapping[str, np.ndarray], b
   keep = {k: v for k, v in prompts.items() if k.startswith("vlm_")}
   keep["vlm_attention_mask"] = keep["vlm_attention_mask"].copy()
   # The prompt alone (drop the assistant header): causal, so the instruction's KV is the same either way.
-  for r in range(len(keep["vlm_attention_mask"])):
-    t1 = int(keep["vlm_text_index"][r][keep["vlm_text_mask"][r]].max()) + 1
+  for r in range(len(keep["vlm_attention_mask"])):  # the prompt ends 2 tokens after its last text/image token
+    t1 = max(int(keep["vlm_text_index"][r][keep["vlm_text_mask"][r]].max()),
+             int(keep["vlm_image_index"][r][keep["vlm_image_mask"][r]].max())) + 1
     keep["vlm_attention_mask"][r, t1 + 2:] = 0
 
   @jax.jit
@@ -544,8 +616,17 @@ def _log(msg: str) -> None:
   print(msg, flush=True)
 
 
-def done(out_dir: str) -> bool:
-  return all(os.path.isfile(os.path.join(out_dir, f)) for f in OUTPUTS)
+def done(out_dir: str, cfg=None) -> bool:
+  """Whether `out_dir` holds a built stand-in (and, given `cfg`, one built with that config)."""
+  if not all(os.path.isfile(os.path.join(out_dir, f)) for f in OUTPUTS):
+    return False
+  if cfg is None:
+    return True
+  with open(os.path.join(out_dir, "grounding_report.json")) as f:
+    built = json.load(f).get("config") or {}
+  want = json.loads(json.dumps(cfg.to_dict() if hasattr(cfg, "to_dict") else dict(cfg)))
+  drop = lambda d: {k: v for k, v in d.items() if k != "out"}  # where it is written is not how it was made
+  return drop(built) == drop(want)
 
 
 def build(cfg, data_dir: str, out_dir: str, progress: bool = True, log=None) -> dict:
@@ -573,8 +654,11 @@ def build(cfg, data_dir: str, out_dir: str, progress: bool = True, log=None) -> 
     tmp_out = os.path.join(work, "out")
     os.makedirs(tmp_out)
     t0 = time.time()
-    params, rows = train(module, init, splits["train"], cfg, os.path.join(tmp_out, "metrics.jsonl"),
+    token_weight = float(cfg.get("token_loss", 0.0))
+    start = {**init, **(init_probe(cfg_dict) if token_weight else {})}
+    params, rows = train(module, start, splits["train"], cfg, os.path.join(tmp_out, "metrics.jsonl"),
                          progress=progress)
+    params, probe = split_probe(params)
     train_s = time.time() - t0
     hf = os.path.join(work, "hf")
     export(params, cfg_dict, base, hf)
@@ -588,6 +672,8 @@ def build(cfg, data_dir: str, out_dir: str, progress: bool = True, log=None) -> 
       texts = greedy_decode(module, params, splits[sp].prompts, layout, tok, progress=progress)
       report["splits"][sp] = score(texts, splits[sp], vis_rate)
       report["splits"][sp]["examples"] = texts[:3]
+      if probe:
+        report["splits"][sp].update(token_grounding(module, params, probe, splits[sp].prompts))
     report["kv_probe"] = kv_probe(module, {"trained": params, "random_init": init}, splits, cfg)
     for f in os.listdir(hf):
       shutil.move(os.path.join(hf, f), os.path.join(tmp_out, f))
@@ -600,6 +686,37 @@ def build(cfg, data_dir: str, out_dir: str, progress: bool = True, log=None) -> 
     shutil.rmtree(work, ignore_errors=True)
   log(format_report(report))
   return report
+
+
+def token_grounding(module, params, probe, prompts: Mapping[str, np.ndarray], batch_size: int = 16) -> dict:
+  """How well the frames' stored KV (last KV layer, through the trained read-out) marks the target's
+  tokens on held-out samples: ROC AUC over real image tokens (0.5 = chance), and the target tokens' share."""
+  from ipjax.vlm.inloop import model_batch
+
+  @jax.jit
+  def logits(p, q, batch):
+    return token_logits(module.merge(p)(model_batch(batch)), batch, q)
+
+  n, scores = len(prompts["vlm_input_ids"]), []
+  keep = {k: v for k, v in prompts.items() if k.startswith("vlm_")}
+  for s in range(0, n, batch_size):
+    idx = np.arange(s, s + batch_size) % n
+    scores.append(np.asarray(logits(params, probe, {k: v[idx] for k, v in keep.items()})))
+  z = np.concatenate(scores)[:n]
+  m = prompts["vlm_image_mask"].astype(bool)
+  return {"token_auc": roc_auc(z[m], prompts["token_target"][m] > 0.5),
+          "token_target_share": float(prompts["token_target"][m].mean())}
+
+
+def roc_auc(score: np.ndarray, label: np.ndarray) -> float:
+  """P(score of a random positive > that of a random negative), ties counting half (Mann-Whitney U)."""
+  from scipy.stats import rankdata
+  pos, n_pos = label.astype(bool), int(label.sum())
+  n_neg = len(label) - n_pos
+  if n_pos == 0 or n_neg == 0:
+    return float("nan")
+  ranks = rankdata(score)
+  return float((ranks[pos].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
 def kv_probe(module, weights: Mapping[str, Mapping], splits: Mapping[str, Split], cfg) -> dict:
@@ -640,6 +757,9 @@ def format_report(rep: dict) -> str:
     lines.append(f"  {sp}: {r['samples']} samples, {r['malformed']} malformed answers")
     for label, key, chance, cname in rows:
       lines.append(f"    {label:24s} {r[key]:6.3f}   chance ({cname}) {r[chance]:.3f}")
+    if "token_auc" in r:
+      lines.append(f"    {'target tokens (KV) AUC':24s} {r['token_auc']:6.3f}   chance 0.500 "
+                   f"(target tokens {r['token_target_share']:.3f} of all)")
   p = rep["kv_probe"]
   lines.append(f"  KV probe (instruction tokens, layers {p['layers']}, {p['samples']} samples, cross-fitted by "
                f"scene): start visible {p.get('start_visible_trained', float('nan')):.3f} (random init "
@@ -655,8 +775,10 @@ def ensure_vlm_standin(cfg, data_dir: str, out_dir: str, progress: bool = True, 
   """The stand-in VLM folder `out_dir`, trained with `cfg` (configs/vlm_standin.py) on `data_dir` unless
   its outputs are already there. Returns `out_dir` (give it to `ipjax.precompute --vlm`)."""
   log = log or _log
-  if done(out_dir):
+  if done(out_dir, cfg):
     return out_dir
+  if done(out_dir):
+    log(f"{out_dir}: built with another config; rebuilding")
   if not os.path.isfile(os.path.join(data_dir, "manifest.json")):
     raise FileNotFoundError(f"{data_dir}: no manifest.json (generate the synthetic data first)")
   log(f"training the grounding stand-in VLM into {out_dir}")
@@ -679,8 +801,8 @@ def main(argv: Sequence[str] | None = None) -> int:
   if not os.path.isfile(os.path.join(args.data, "manifest.json")):
     print(f"error: --data {args.data}: no manifest.json (not a synthetic data folder)", file=sys.stderr)
     return 2
-  if done(args.out):
-    print(f"{args.out}: already built (delete it to rebuild)")
+  if done(args.out, cfg):
+    print(f"{args.out}: already built with this config (delete it to rebuild)")
     with open(os.path.join(args.out, "grounding_report.json")) as f:
       print(format_report(json.load(f)))
     return 0

@@ -15,6 +15,12 @@ and the processor expands each <|image_pad|> into the frame's h * w tokens (row-
 frame i = [s_i, s_i + h_i w_i) with s_i one past the i-th <|vision_start|>; instruction = one past the
 last <|vision_end|> up to (not including) the next <|im_end|>.
 
+Prompt order "instruction_first" (a recipe switch, not the paper's) puts the instruction right after the
+turn header instead, `<|im_start|>user\\n{instruction}<|vision_start|>...<|vision_end|><|im_end|>\\n`,
+so in a causal model the frames' keys and values depend on the words (which object is meant) while the
+instruction's no longer see the frames; the instruction is then the tokens between the header and the
+first <|vision_start|>. `locate_tokens` reads either order off the tokens.
+
 Only the base `Qwen3VLModel` runs (no LM head), and the forward stops right after the last chosen
 layer's V projection, so later layers are never computed.
 """
@@ -58,12 +64,17 @@ class NoVideoQwen3VLProcessor(Qwen3VLProcessor):
     return super().check_argument_for_proper_class(argument_name, argument)
 
 
+PROMPT_ORDERS = ("frames_first", "instruction_first")  # module docstring; frames_first is the paper's
+USER_HEADER = "<|im_start|>user\n"
+
+
 @dataclasses.dataclass(frozen=True)
 class SpecialIds:
   image_pad: int
   vision_start: int
   vision_end: int
   im_end: int
+  header_len: int = 3  # tokens of USER_HEADER (where an instruction_first instruction starts)
 
 
 @dataclasses.dataclass
@@ -115,7 +126,8 @@ def special_ids(processor) -> SpecialIds:
   tok = processor.tokenizer
   ids = SpecialIds(image_pad=int(processor.image_token_id), vision_start=int(processor.vision_start_token_id),
                    vision_end=int(processor.vision_end_token_id),
-                   im_end=int(tok.convert_tokens_to_ids("<|im_end|>")))
+                   im_end=int(tok.convert_tokens_to_ids("<|im_end|>")),
+                   header_len=len(tok(USER_HEADER, add_special_tokens=False)["input_ids"]))
   if ids.im_end == tok.unk_token_id:
     raise VLMError("the tokenizer has no <|im_end|> token; is this a Qwen3-VL folder?")
   return ids
@@ -153,10 +165,18 @@ def load_vlm(path: str, device: str = "cpu", dtype: str = "bf16", max_tokens: in
              device=torch.device(device), dtype=DTYPES[dtype])
 
 
-def build_prompt(processor, num_frames: int, instruction: str) -> str:
-  """One user turn: every frame's image placeholder in order, then the instruction (module docstring)."""
-  frame = processor.vision_start_token + processor.image_token + processor.vision_end_token
-  return f"<|im_start|>user\n{frame * num_frames}{instruction}<|im_end|>\n"
+def check_order(order: str) -> str:
+  if order not in PROMPT_ORDERS:
+    raise VLMError(f"prompt order {order!r}: use one of {list(PROMPT_ORDERS)}")
+  return order
+
+
+def build_prompt(processor, num_frames: int, instruction: str, order: str = "frames_first") -> str:
+  """One user turn: every frame's image placeholder in order, then the instruction, or the instruction
+  first with order="instruction_first" (module docstring)."""
+  frames = (processor.vision_start_token + processor.image_token + processor.vision_end_token) * num_frames
+  body = f"{instruction}{frames}" if check_order(order) == "instruction_first" else f"{frames}{instruction}"
+  return f"{USER_HEADER}{body}<|im_end|>\n"
 
 
 def check_instruction(processor, instruction: str) -> str | None:
@@ -171,15 +191,16 @@ def check_instruction(processor, instruction: str) -> str | None:
   return None
 
 
-def prepare_inputs(vlm: VLM, items: Sequence[tuple[np.ndarray, str]]):
-  """Processor outputs for a batch of (frames uint8 [F, H, W, 3], instruction) pairs, padded on the right.
+def prepare_inputs(vlm: VLM, items: Sequence[tuple[np.ndarray, str]], order: str = "frames_first"):
+  """Processor outputs for a batch of (frames uint8 [F, H, W, 3], instruction) pairs, padded on the right;
+  `order` of the prompt (module docstring).
 
   Right padding keeps every valid token at the same index and (causal attention, M-RoPE positions from
   the attention mask) with the same KV as when the sample runs alone.
   """
   texts, images = [], []
   for frames, instruction in items:
-    texts.append(build_prompt(vlm.processor, len(frames), instruction))
+    texts.append(build_prompt(vlm.processor, len(frames), instruction, order))
     images.extend(np.ascontiguousarray(f) for f in frames)
   return vlm.processor(text=texts, images=images, padding=True, padding_side="right", return_tensors="pt",
                        size=vlm.policy.processor_size(), input_data_format="channels_last")
@@ -202,10 +223,11 @@ class TokenLayout:
 
 
 def locate_tokens(input_ids: np.ndarray, grid_thw: np.ndarray, ids: SpecialIds, merge: int) -> TokenLayout:
-  """Finds the frames and the instruction in one unpadded token sequence.
+  """Finds the frames and the instruction in one unpadded token sequence, of either prompt order.
 
   input_ids: int [S]. grid_thw: int [F, 3] the processor's `image_grid_thw` rows (1, 2h, 2w) for this sample.
-  Checks the layout fully (every frame is <|vision_start|>, h * w image tokens, <|vision_end|>).
+  Checks the layout fully (every frame is <|vision_start|>, h * w image tokens, <|vision_end|>). Nothing
+  between the last <|vision_end|> and <|im_end|> means the instruction came first, after the turn header.
   """
   input_ids = np.asarray(input_ids)
   starts = np.flatnonzero(input_ids == ids.vision_start)
@@ -224,9 +246,13 @@ def locate_tokens(input_ids: np.ndarray, grid_thw: np.ndarray, ids: SpecialIds, 
       raise VLMError(f"image {i}: expected {count} image tokens between vision start/end")
   text_start = int(ends[-1]) + 1
   after = np.flatnonzero(input_ids[text_start:] == ids.im_end)
-  if len(after) == 0 or after[0] == 0:
-    raise VLMError("no instruction tokens between the last image and <|im_end|>")
-  return TokenLayout(frame_start=starts + 1, grid=grid, text=(text_start, text_start + int(after[0])))
+  if len(after) == 0:
+    raise VLMError("no <|im_end|> after the last image")
+  if after[0] > 0:
+    return TokenLayout(frame_start=starts + 1, grid=grid, text=(text_start, text_start + int(after[0])))
+  if starts[0] <= ids.header_len:
+    raise VLMError("no instruction tokens between the last image and <|im_end|>, nor before the first image")
+  return TokenLayout(frame_start=starts + 1, grid=grid, text=(ids.header_len, int(starts[0])))
 
 
 class _StopForward(Exception):
@@ -310,13 +336,13 @@ def to_numpy(x: torch.Tensor, storage_bf16: bool) -> np.ndarray:
 
 @torch.inference_mode()
 def extract_kv(vlm: VLM, items: Sequence[tuple[np.ndarray, str]], layers: Sequence[int],
-               storage_bf16: bool = True, inputs=None) -> list[ExtractedKV]:
+               storage_bf16: bool = True, inputs=None, order: str = "frames_first") -> list[ExtractedKV]:
   """KV for a batch of (observed frames uint8 [F, H, W, 3], instruction) pairs, in one forward.
 
-  inputs: `prepare_inputs(vlm, items)` when already made (e.g. on a loader thread while the model runs).
+  inputs: `prepare_inputs(vlm, items, order)` when already made (e.g. on a loader thread while the model runs).
   """
   if inputs is None:
-    inputs = prepare_inputs(vlm, items)
+    inputs = prepare_inputs(vlm, items, order)
   inputs = {k: v.to(vlm.device) if hasattr(v, "to") else v for k, v in inputs.items()}
   with KVCapture(vlm.model, layers, stop_early=True) as cap:
     vlm.model(**inputs, use_cache=False)

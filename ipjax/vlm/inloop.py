@@ -60,6 +60,7 @@ class VLMInputSpec:
   min_tokens: int = 64
   max_seq_len: int = 0  # L; 0: S * (Ti + 2) + Tt + 16 (frames with their vision start/end, the instruction,
                         # the chat-turn tokens)
+  prompt_order: str = "frames_first"  # hf_kv.PROMPT_ORDERS (the precompute job's --prompt-order)
 
   @property
   def seq_len(self) -> int:
@@ -107,7 +108,7 @@ def sample_inputs(frames: np.ndarray, instruction: str, spec: VLMInputSpec) -> d
   n = len(frames)
   if not 1 <= n <= S:
     raise ValueError(f"{n} observed frames for {S} VLM frame slots")
-  inputs = hf_kv.prepare_inputs(proc, [(frames, instruction)])  # the precompute job's processor call
+  inputs = hf_kv.prepare_inputs(proc, [(frames, instruction)], spec.prompt_order)  # the precompute job's call
   grid_thw = q._np(inputs["image_grid_thw"])
   batch = q.prepare_batch(inputs, proc.cfg, max_patches=int(max(P, grid_thw.prod(-1).max())))
   layout = q.token_layouts(batch, grid_thw, proc.ids, vc.spatial_merge_size)[0]
