@@ -84,8 +84,9 @@ def test_config_token_ids_follow_the_tokenizer(tiny_dir):
   assert ids["<|image_pad|>"] > 255  # not the bytes' ids, nor the real tokenizer's
   assert (cfg.image_token_id, cfg.vision_start_token_id, cfg.vision_end_token_id) == (
       ids["<|image_pad|>"], ids["<|vision_start|>"], ids["<|vision_end|>"])
+  # header_len: "<|im_start|>user\n" is <|im_start|>, "u", "se", "r", "\n" in the tiny byte-level vocabulary.
   assert vlm.ids == hf_kv.SpecialIds(image_pad=ids["<|image_pad|>"], vision_start=ids["<|vision_start|>"],
-                                     vision_end=ids["<|vision_end|>"], im_end=ids["<|im_end|>"])
+                                     vision_end=ids["<|vision_end|>"], im_end=ids["<|im_end|>"], header_len=5)
   assert cfg.text_config.vocab_size >= len(tok)
   assert cfg.text_config.rope_parameters["mrope_section"] == [6, 5, 5]
 
