@@ -212,13 +212,14 @@ def stack(examples: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]
 
 # ============================================================================ model, loss
 
-def lm_logits(vlm, batch: Mapping[str, jax.Array]) -> jax.Array:
+def lm_logits(vlm, batch: Mapping[str, jax.Array], out: Mapping[str, jax.Array] | None = None) -> jax.Array:
   """float32 [B, L, V]: next-token logits of the Flax Qwen3-VL on `vlm_*` inputs. The LM head is the tied
-  token embedding (the tiny config has tie_word_embeddings=True, as the 4B), logits = final-norm hidden @ E^T."""
+  token embedding (the tiny config has tie_word_embeddings=True, as the 4B), logits = final-norm hidden @ E^T.
+  out: the model's output on the batch with `return_hidden=True`, when already computed."""
   from ipjax.vlm.inloop import model_batch
   if not vlm.cfg.tie_word_embeddings:
     raise ValueError("the stand-in needs tied word embeddings (the Flax model holds no separate LM head)")
-  hidden = vlm(model_batch(batch), return_hidden=True)["hidden"]  # [B, L, D]
+  hidden = (vlm(model_batch(batch), return_hidden=True) if out is None else out)["hidden"]  # [B, L, D]
   emb = vlm.language_model.embed_tokens.embedding[...]  # [V, D]
   return jnp.einsum("bld,vd->blv", hidden.astype(jnp.float32), emb.astype(jnp.float32))
 
@@ -296,10 +297,8 @@ def standin_loss(params: Mapping[str, jax.Array], module, batch: Mapping[str, ja
   if not token_weight:
     lm, n = lm_loss(vlm, batch)
     return lm, {"lm": lm, "tokens": n}
-  out = vlm(model_batch(batch), return_hidden=True)
-  emb = vlm.language_model.embed_tokens.embedding[...]
-  logits = jnp.einsum("bld,vd->blv", out["hidden"].astype(jnp.float32), emb.astype(jnp.float32))
-  lm, n = lm_loss(vlm, batch, logits)
+  out = vlm(model_batch(batch), return_hidden=True)  # one forward for both losses
+  lm, n = lm_loss(vlm, batch, lm_logits(vlm, batch, out))
   tok = token_loss(token_logits(out, batch, probe), batch)
   return lm + token_weight * tok, {"lm": lm, "token": tok, "tokens": n}
 
