@@ -29,15 +29,15 @@ def get_config(arg: str | None = None):
   if variant not in ("tiny", "smoke"):
     raise ValueError(f"unknown variant {variant!r}: use '', tiny or smoke")
 
-  # The paper's architecture and losses, with five switches on (README "The recipe in miniature" has their
+  # The paper's architecture and losses, with six switches on (README "The recipe in miniature" has their
   # ablation): observed frames also read the instruction, the target camera token reads the grounding
-  # heads' answer, the target camera looks at the start frame's grounded point when it sees the target,
-  # the target's translation loss is on its camera centre, and the rotation loss does not tell q from -q
-  # (targets behind the start camera).
+  # heads' answer, the target camera looks at the grounded point when a frame sees the target and stands
+  # 0.3 of the way there from the start camera, the target's translation loss is on its camera centre, and
+  # the rotation loss does not tell q from -q (targets behind the start camera).
   c.model.size = "tiny"
   c.model.dtype = "float32"
   c.model.remat = "none"
-  switches = dict(observed_read_text=True, target_grounding=True, target_aim=True)
+  switches = dict(observed_read_text=True, target_grounding=True, target_aim=True, target_approach=0.3)
   c.model.iperceive = dict(fusion_layers=(0, 2), vlm_layers=(8, 35), **switches)
   c.loss.target_centre = True
   c.loss.rotation_sign_invariant = True

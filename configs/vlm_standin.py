@@ -32,6 +32,14 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # KV cannot say which object is meant, and answers alone (150 steps) did not teach the KV to mark it.
   c.prompt_order = "instruction_first"
   c.token_loss = 1.0
+  # Architecture changes to the tiny random VLM it starts from (`ipjax.vlm.tiny.tiny_config` overrides; then
+  # kv_layers and the main config's vlm.layers must name layers it has), and extra examples per training
+  # sample naming other objects in its frames (`grounding.referring_examples`). Both off: 4 layers of width
+  # 128 ran 1.0 s a step against 1.98, and 600 steps of it with 2 referring examples reached a held-out
+  # token AUC of 0.78 / 0.75 (val / test) against 0.73 / 0.73 here, not the named object either (README).
+  c.text_arch = {}
+  c.vision_arch = {}
+  c.referring = 0
   c.limit = 0  # samples per split (0: all)
   c.eval_splits = ("val", "test")
   # Samples per held-out split in the report (0: all): greedy decoding without a KV cache costs a full

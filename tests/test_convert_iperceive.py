@@ -28,7 +28,8 @@ from ipjax.model.init import create, from_params, init_from_vggt
 from ipjax.model.iperceive import IPerceive
 
 TINY = IPerceiveConfig.tiny()
-SWITCHES = IPerceiveConfig.tiny(observed_read_text=True, target_grounding=True, target_aim=True)  # :tiny
+SWITCHES = IPerceiveConfig.tiny(observed_read_text=True, target_grounding=True, target_aim=True,
+                                target_approach=0.3)  # :tiny
 
 
 def numpy_sd(sd: dict) -> dict[str, np.ndarray]:

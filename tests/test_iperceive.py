@@ -1,5 +1,7 @@
 """I-Perceive model invariants: zero gates, padding, ablation switches."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -205,3 +207,16 @@ def test_target_aim_turns_only_the_target_camera_toward_the_start_frames_grounde
     assert np.allclose(cam[on, :2], 0, atol=1e-4) and np.all(cam[on, 2] > 0), it
   with pytest.raises(ValueError, match="target_aim needs"):
     IPerceiveConfig.tiny(target_aim=True, grounding_head=False)
+  for bad in (dict(target_approach=0.3), dict(target_aim=True, target_approach=1.0)):
+    with pytest.raises(ValueError, match="target_approach"):
+      IPerceiveConfig.tiny(**bad)
+  # target_approach: the same model's target camera stands 0.3 of the way from the start camera (the origin)
+  # to the start frame's grounded point, and still looks at it.
+  aimed.cfg = dataclasses.replace(aimed.cfg, target_approach=0.3)
+  aimed.grounding_head.visibility.bias.set_value(jax.numpy.asarray([6.0]))
+  c = FORWARD(aimed, images, mask, kv)
+  np.testing.assert_array_equal(np.asarray(c["world_points"]), np.asarray(b["world_points"]))
+  w2c, _ = geometry.pose_encoding_to_extri_intri(np.asarray(c["pose_enc"])[:, -1].astype(np.float64), (H, W))
+  np.testing.assert_allclose(geometry.camera_centers(w2c), 0.3 * point[:, 0], atol=1e-4)
+  cam = geometry.transform_points(w2c, point[:, 0, None].astype(np.float64))[:, 0]
+  assert np.allclose(cam[:, :2], 0, atol=1e-4) and np.all(cam[:, 2] > 0)

@@ -226,3 +226,29 @@ def test_token_targets_mark_the_tokens_over_the_target_and_auc_counts_pairs():
   assert t.shape == (3, 12) and t[0].nonzero()[0].tolist() == [7] and not t[1:].any()
   assert g.roc_auc(np.array([0.1, 0.9, 0.4, 0.8]), np.array([0, 1, 0, 1])) == 1.0
   assert g.roc_auc(np.array([0.5, 0.5, 0.2]), np.array([0, 1, 1])) == 0.25
+
+
+def test_referring_examples_name_other_seen_objects_unambiguously(tmp_path):
+  """Extra training examples (configs/vlm_standin.py `referring`): each names, by its own words, an object
+  other than the target that covers at least MIN_REFERRED_PIXELS of the observed frames, and its masks are
+  exactly that object's pixels; no object whose words fit another one in the scene."""
+  from ipjax.data import synthetic
+  from ipjax.data.instructions import ambiguous, base_words
+  data = str(tmp_path / "synth")
+  assert synthetic.main(["--out", data, "--scenes", "3", "--samples-per-scene", "3", "--workers", "1",
+                         "--width", "64", "--height", "48"]) == 0
+  rng, made = np.random.default_rng(0), 0
+  for split in records.read_manifest(data)["splits"]:
+    src = records.open_split(data, split)
+    for i in range(len(src)):
+      s = src.get(i)
+      scene = synthetic.load_scene(data, s.scene_id)[0]
+      by_id = {o.instance_id: o for o in scene.furniture()}
+      obs = np.asarray(s.instance[:s.num_observed])
+      for text, masks in g.referring_examples(s, scene, 3, rng):
+        ids = set(np.unique(obs[masks]).tolist())
+        assert len(ids) == 1 and (oid := ids.pop()) != s.target_object_id
+        assert np.array_equal(masks, obs == oid) and masks.sum() >= g.MIN_REFERRED_PIXELS
+        assert base_words(by_id[oid]) in json.loads(text)["text"] and not ambiguous(by_id[oid], scene)
+        made += 1
+  assert made >= 3

@@ -40,6 +40,18 @@ def test_norm_weights_are_not_ones():
   assert float((w.detach() - 1).abs().max()) > 0.05
 
 
+def test_config_overrides_change_the_architecture_and_keep_the_vision_output_width():
+  """A stand-in's shallower, wider text model (configs/vlm_standin.py `text_arch`): the vision merger's output
+  follows the text width unless the override names it."""
+  c = tiny.tiny_config(text_overrides=dict(num_hidden_layers=4, hidden_size=128, intermediate_size=256))
+  assert (c.text_config.num_hidden_layers, c.text_config.hidden_size, c.vision_config.out_hidden_size) == (4, 128, 128)
+  assert tiny.tiny_config().vision_config.out_hidden_size == tiny.tiny_config().text_config.hidden_size == 64
+  v = tiny.tiny_config(vision_overrides=dict(hidden_size=48, out_hidden_size=64)).vision_config
+  assert (v.hidden_size, v.out_hidden_size) == (48, 64)
+  model = tiny.random_model(c, seed=0)
+  assert len(model.model.language_model.layers) == 4
+
+
 def test_byte_level_tokenizer_has_one_token_per_byte_and_qwen_special_tokens():
   tok = tiny.byte_level_tokenizer()
   text = 'look at the red chair {"point":[412,230]} é 中 🙂'

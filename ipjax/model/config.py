@@ -120,6 +120,12 @@ class IPerceiveConfig:
   # (visibility > 0.5): the view templates all look at the object, and a small model regresses where
   # to stand far sooner than where to look. Rotation gradients then reach the pose through its centre.
   target_aim: bool = False
+  # With target_aim, the target camera also moves this share of the way from the start camera toward the
+  # grounded point (0: it stands where the camera head puts it), and the point may come from any observed
+  # frame: the start frame's when it sees the target, else the frame that sees it best. A sight line the
+  # start camera has to the target is free space, so a camera on it does not collide; the tiny model's
+  # regressed centre (an average over the templates' directions) often does, and stands behind the start.
+  target_approach: float = 0.0
 
   def __post_init__(self):
     if len(self.fusion_layers) != len(self.vlm_layers):
@@ -134,6 +140,8 @@ class IPerceiveConfig:
       raise ValueError("target_grounding needs the grounding head, the point head and the camera head")
     if self.target_aim and not (self.grounding_head and self.geometry.point_head and self.geometry.camera_head):
       raise ValueError("target_aim needs the grounding head, the point head and the camera head")
+    if not 0.0 <= self.target_approach < 1.0 or (self.target_approach and not self.target_aim):
+      raise ValueError(f"target_approach {self.target_approach} must be in [0, 1) and needs target_aim")
     if self.vlm_head_dim % 4 or self.semantic_pool < 1:
       raise ValueError("vlm_head_dim must be divisible by 4 and semantic_pool >= 1")
 

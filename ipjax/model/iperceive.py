@@ -115,15 +115,30 @@ def grounding_cue(grounding: dict, world_points: Array, frame_mask: Array, hw: t
   return jax.lax.stop_gradient(cue)
 
 
-AIM_VISIBILITY = 0.5  # the start frame's visibility above which `target_aim` turns the target camera
+AIM_VISIBILITY = 0.5  # the visibility above which `target_aim` turns the target camera
 
 
-def aim_target(pose_enc: Array, point: Array, vis: Array) -> Array:
-  """`pose_enc [B, S+1, 9]` with the target's camera (last) turned to look at `point [B, 3]` where
-  `vis [B]` exceeds AIM_VISIBILITY (IPerceiveConfig.target_aim)."""
+def aim_target(pose_enc: Array, point: Array, vis: Array, approach: float = 0.0) -> Array:
+  """`pose_enc [B, S+1, 9]` with the target's camera (last) turned to look at a grounded point of
+  `point [B, S, 3]` (start-camera frame) where that frame's `vis [B, S]` exceeds AIM_VISIBILITY
+  (IPerceiveConfig.target_aim, target_approach).
+
+  approach 0: the start frame's point, the camera's centre kept. approach > 0: the start frame's point when
+  it sees the target, else the point of the frame that sees it best; the centre is put `approach` of the way
+  from the start camera (the origin) to that point."""
   target = pose_enc[:, -1].astype(jnp.float32)
-  aimed = geometry.aim_pose_encoding(target, jax.lax.stop_gradient(point))
-  target = jnp.where(jax.lax.stop_gradient(vis)[:, None] > AIM_VISIBILITY, aimed, target)
+  point, vis = jax.lax.stop_gradient(point), jax.lax.stop_gradient(vis)
+  src = jnp.zeros(vis.shape[:1], jnp.int32)
+  if approach:
+    src = jnp.where(vis[:, 0] > AIM_VISIBILITY, 0, jnp.argmax(vis, axis=1)).astype(jnp.int32)
+  p = jnp.take_along_axis(point, src[:, None, None], axis=1)[:, 0]  # [B, 3]
+  v = jnp.take_along_axis(vis, src[:, None], axis=1)[:, 0]  # [B]
+  if approach:
+    eye = approach * p
+    rot = geometry.quat_to_mat(target[:, 3:7])
+    target = jnp.concatenate([-(rot @ eye[:, :, None])[..., 0], target[:, 3:]], axis=-1)
+  aimed = geometry.aim_pose_encoding(target, p)
+  target = jnp.where(v[:, None] > AIM_VISIBILITY, aimed, pose_enc[:, -1].astype(jnp.float32))
   return pose_enc.at[:, -1].set(target.astype(pose_enc.dtype))
 
 
@@ -264,8 +279,8 @@ class IPerceive(nnx.Module):
         cue = grounding_cue(out["grounding"], out["world_points"], frame_mask, hw)
         camera_in = last.at[:, s, 0].add(self.target_grounding_mlp(cue).astype(last.dtype))
       poses = self.camera_head(camera_in, full_mask)
-      if cfg.target_aim:  # the start frame's grounded point: its 3D points need no relative pose
+      if cfg.target_aim:  # grounded points in the start camera's frame: they need no relative pose
         point_3d, vis = grounded_points(out["grounding"], out["world_points"], frame_mask)
-        poses = [aim_target(p, point_3d[:, 0], vis[:, 0]) for p in poses]
+        poses = [aim_target(p, point_3d, vis, cfg.target_approach) for p in poses]
       out.update(pose_enc_list=poses, pose_enc=poses[-1], target_pose_enc=poses[-1][:, -1])
     return out

@@ -131,17 +131,49 @@ def mask_grounding(mask: np.ndarray, frame: int) -> FrameGrounding | None:
   return FrameGrounding(frame, point, box)
 
 
-def target_masks(sample) -> np.ndarray:
-  """bool [F-1, H, W]: the target's pixels in each observed frame (all False without instance masks)."""
+def target_masks(sample, object_id: int | None = None) -> np.ndarray:
+  """bool [F-1, H, W]: the target's (or `object_id`'s) pixels in each observed frame (all False without
+  instance masks)."""
   obs = sample.num_observed
-  if sample.instance is None or sample.target_object_id is None:
+  object_id = sample.target_object_id if object_id is None else object_id
+  if sample.instance is None or object_id is None:
     return np.zeros((obs,) + sample.frame_size, bool)
-  return np.asarray(sample.instance[:obs]) == sample.target_object_id
+  return np.asarray(sample.instance[:obs]) == object_id
+
+
+def masks_answer(masks: np.ndarray) -> list[FrameGrounding]:
+  """The answer entries of per-frame masks bool [F-1, H, W] (frames numbered from 1)."""
+  return [g for i, m in enumerate(masks) if (g := mask_grounding(m, i + 1)) is not None]
 
 
 def sample_answer(sample) -> list[FrameGrounding]:
-  masks = target_masks(sample)
-  return [g for i, m in enumerate(masks) if (g := mask_grounding(m, i + 1)) is not None]
+  return masks_answer(target_masks(sample))
+
+
+MIN_REFERRED_PIXELS = 30  # an object named by an extra referring example covers at least this much of a frame
+
+
+def referring_examples(sample, scene, n: int, rng: np.random.Generator) -> list[tuple[str, np.ndarray]]:
+  """Up to `n` (instruction JSON, masks bool [F-1, H, W]) naming other objects seen in the sample's observed
+  frames, each unambiguously by its words ("look at the red chair", ipjax/data/instructions.py): the same
+  frames with another object asked for, so that only reading the words tells the targets apart (a sample's
+  own target alone can be found by where furniture is)."""
+  from ipjax.data.instructions import TEMPLATES, ambiguous, base_words
+  from ipjax.data.schema import instruction_json
+  if sample.instance is None:
+    return []
+  obs = np.asarray(sample.instance[:sample.num_observed])
+  ids, counts = np.unique(obs, return_counts=True)
+  seen = {int(i) for i, c in zip(ids, counts) if c >= MIN_REFERRED_PIXELS}
+  texts = next(t for t in TEMPLATES if t.name == "look_at").texts
+  objs = [o for o in scene.furniture() if o.instance_id in seen and o.instance_id != sample.target_object_id
+          and not ambiguous(o, scene)]
+  out = []
+  for k in rng.permutation(len(objs))[:n]:
+    obj = objs[int(k)]
+    text = texts[int(rng.integers(len(texts)))].format(obj=base_words(obj))
+    out.append((instruction_json(text), obs == obj.instance_id))
+  return out
 
 
 # ============================================================================ training inputs
@@ -316,29 +348,39 @@ class Split:
 
 
 def load_split(data_dir: str, split: str, layout: Layout, max_entries: int, box: bool = True, limit: int = 0,
-               progress: bool = True) -> Split:
+               referring: int = 0, seed: int = 0, progress: bool = True) -> Split:
   """Examples of one split; the answer text keeps the first `max_entries` visible frames, with their boxes
-  if `box` (the full truth stays in `answers` for scoring)."""
+  if `box` (the full truth stays in `answers` for scoring). `referring` > 0 adds up to that many examples per
+  sample naming other objects in its frames (`referring_examples`; for training)."""
   from tqdm import tqdm
 
   from ipjax.data.records import open_split
+  from ipjax.data.synthetic import load_scene
   from ipjax.vlm import inloop
   src = open_split(data_dir, split)
   n = len(src) if not limit else min(limit, len(src))
+  rng = np.random.default_rng(seed)
+  scene_of: dict = {}
   ex, pr, answers, masks, scenes = [], [], [], [], []
   for i in tqdm(range(n), desc=f"inputs {split}", disable=not progress, leave=False):
     s = src.get(i)
     frames = s.observed_images()[:layout.spec.max_frames]
-    ans = [g for g in sample_answer(s) if g.frame <= len(frames)]
-    said = [g if box else dataclasses.replace(g, box=None) for g in ans[:max_entries]]
-    x = inloop.sample_inputs(frames, s.instruction_json(), layout.spec)
-    x["token_target"] = token_targets(target_masks(s), x["vlm_image_grid"], layout.spec.max_frames,
-                                      layout.spec.max_image_tokens)
-    ex.append(with_answer(x, format_answer(said), layout))
-    pr.append(with_answer(x, None, layout))
-    answers.append(ans)
-    masks.append(target_masks(s)[:len(frames)])
-    scenes.append(s.scene_id)
+    asks = [(s.instruction_json(), target_masks(s))]
+    if referring:
+      if s.scene_id not in scene_of:
+        scene_of[s.scene_id] = load_scene(data_dir, s.scene_id)[0]
+      asks += referring_examples(s, scene_of[s.scene_id], referring, rng)
+    for instruction, m in asks:
+      ans = [g for g in masks_answer(m) if g.frame <= len(frames)]
+      said = [g if box else dataclasses.replace(g, box=None) for g in ans[:max_entries]]
+      x = inloop.sample_inputs(frames, instruction, layout.spec)
+      x["token_target"] = token_targets(m, x["vlm_image_grid"], layout.spec.max_frames,
+                                        layout.spec.max_image_tokens)
+      ex.append(with_answer(x, format_answer(said), layout))
+      pr.append(with_answer(x, None, layout))
+      answers.append(ans)
+      masks.append(m[:len(frames)])
+      scenes.append(s.scene_id)
   vis = np.asarray([bool(a) and a[0].frame == 1 for a in answers])
   return Split(stack(ex), stack(pr), answers, masks, scenes, vis)
 
@@ -640,11 +682,14 @@ def build(cfg, data_dir: str, out_dir: str, progress: bool = True, log=None) -> 
   os.makedirs(parent, exist_ok=True)
   work = tempfile.mkdtemp(prefix=".vlm_standin-", dir=parent)
   try:
-    base = write_tiny(os.path.join(work, "base"), seed=cfg.seed)  # the init: the tiny random VLM
+    # The init: the tiny random VLM, with the config's architecture changes (configs/vlm_standin.py).
+    base = write_tiny(os.path.join(work, "base"), seed=cfg.seed, text_overrides=dict(cfg.get("text_arch") or {}),
+                      vision_overrides=dict(cfg.get("vision_arch") or {}))
     layout = make_layout(base, cfg)
     t0 = time.time()
     limit_of = lambda sp: cfg.limit if sp == "train" else (cfg.get("eval_limit", 0) or cfg.limit)
     splits = {sp: load_split(data_dir, sp, layout, cfg.max_entries, cfg.answer_box, limit=limit_of(sp),
+                             referring=int(cfg.get("referring", 0)) if sp == "train" else 0, seed=cfg.seed,
                              progress=progress)
               for sp in ("train", *cfg.eval_splits)}
     log(f"inputs: {', '.join(f'{k} {len(v.answers)}' for k, v in splits.items())} samples "

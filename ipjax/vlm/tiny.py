@@ -112,11 +112,13 @@ def _token_ids(tok) -> dict[str, int]:
               vision_start_token_id=ids["<|vision_start|>"], vision_end_token_id=ids["<|vision_end|>"])
 
 
-def tiny_config(tok=None) -> Qwen3VLConfig:
+def tiny_config(tok=None, text_overrides: dict | None = None, vision_overrides: dict | None = None
+                ) -> Qwen3VLConfig:
   """36 decoder layers, hidden 64, 4 query / 2 KV heads (GQA 2) of head_dim 32; ViT depth 4, hidden 32.
 
   mrope_section [6, 5, 5] keeps Qwen3-VL's interleaved T/H/W layout (head_dim = 2 * sum(sections)).
-  ~2 M parameters; one forward of two small frames takes ~0.1 s on one CPU core.
+  ~2 M parameters; one forward of two small frames takes ~0.1 s on one CPU core. The overrides replace
+  entries of the text / vision config (e.g. a shallower, wider stand-in, configs/vlm_standin.py).
   """
   tok = tok or word_tokenizer()
   vocab = -(-len(tok) // 16) * 16
@@ -126,12 +128,13 @@ def tiny_config(tok=None) -> Qwen3VLConfig:
     rope_parameters={"rope_type": "default", "rope_theta": 5_000_000.0, "mrope_section": [6, 5, 5],
                      "mrope_interleaved": True},
     attention_bias=False, tie_word_embeddings=True,
-  )
+  ) | dict(text_overrides or {})
   vision = dict(
     depth=4, hidden_size=32, intermediate_size=64, num_heads=2, hidden_act="gelu_pytorch_tanh", patch_size=16,
-    temporal_patch_size=2, spatial_merge_size=2, in_channels=3, out_hidden_size=64,
+    temporal_patch_size=2, spatial_merge_size=2, in_channels=3,
     num_position_embeddings=256, deepstack_visual_indexes=[1, 2, 3],
-  )
+  ) | dict(vision_overrides or {})
+  vision.setdefault("out_hidden_size", text["hidden_size"])
   return Qwen3VLConfig(text_config=text, vision_config=vision, tie_word_embeddings=True, **_token_ids(tok))
 
 
@@ -177,11 +180,13 @@ def random_model(config: Qwen3VLConfig, seed: int = 0, dtype: torch.dtype = torc
   return model.eval()
 
 
-def write_tiny(out: str, seed: int = 0) -> str:
-  """Builds the tiny random Qwen3-VL and saves model, tokenizer and image processor to `out`."""
+def write_tiny(out: str, seed: int = 0, text_overrides: dict | None = None,
+               vision_overrides: dict | None = None) -> str:
+  """Builds the tiny random Qwen3-VL (`tiny_config`, with its overrides) and saves model, tokenizer and
+  image processor to `out`."""
   os.makedirs(out, exist_ok=True)
   tok = word_tokenizer()
-  model = random_model(tiny_config(tok), seed=seed)
+  model = random_model(tiny_config(tok, text_overrides, vision_overrides), seed=seed)
   model.save_pretrained(out)
   tok.save_pretrained(out)
   image_processor().save_pretrained(out)
