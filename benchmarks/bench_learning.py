@@ -11,11 +11,14 @@ another case's instruction (`--other-instruction`):
 |---|---|---|
 | random | the tiny random Qwen3-VL's | random |
 | oracle_image | image tokens marked where the target is (`ipjax.oracle_kv`), words random | random |
-| oracle_text | the instruction tokens carry the target pose (pathway test) | random |
+| oracle_image_geometry | the same image oracle | the geometry stand-in |
+| oracle_text | the instruction tokens carry the target pose (pathway test; `target_aim` off) | random |
 | standin_vlm | the semantics stand-in (Qwen3-VL pre-trained on grounding) | random |
 | standins | the semantics stand-in | the geometry stand-in (VGGT pre-trained) |
 
-The :tiny recipe's own switches stay as they are in every rung (`--switches` adds overrides to all).
+The :tiny recipe's own switches stay as they are in every rung but oracle_text, which turns `target_aim` (and
+so `target_approach`) off: they replace the camera head's pose where a frame sees the target, and that rung
+tests whether the camera head itself gets the instruction KV's pose (`--switches` adds overrides to all).
 Per rung the table gives the last logged train losses (heatmap, visibility, coord, camera), e_r and F1 of
 the model and of the start pose, and the paired differences (model - start, model - another
 instruction) with their 95% bootstrap intervals: a rung learns its task when model - start is below 0
@@ -38,7 +41,10 @@ from benchmarks.common import machine, table, write_json
 RUNGS = {
     "random": ["--config.standin.vlm=False", "--config.standin.geometry=False"],
     "oracle_image": ["--config.standin.vlm=False", "--config.standin.geometry=False", "--config.oracle_kv=image"],
-    "oracle_text": ["--config.standin.vlm=False", "--config.standin.geometry=False", "--config.oracle_kv=text"],
+    "oracle_image_geometry": ["--config.standin.vlm=False", "--config.standin.geometry=True",
+                              "--config.oracle_kv=image"],
+    "oracle_text": ["--config.standin.vlm=False", "--config.standin.geometry=False", "--config.oracle_kv=text",
+                    "--config.model.iperceive.target_aim=False", "--config.model.iperceive.target_approach=0.0"],
     "standin_vlm": ["--config.standin.vlm=True", "--config.standin.geometry=False"],
     "standins": ["--config.standin.vlm=True", "--config.standin.geometry=True"],
 }
