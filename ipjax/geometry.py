@@ -203,17 +203,21 @@ def look_at_cam_to_world(eye: Array, target: Array, up: Array = (0.0, 0.0, 1.0))
   return to_homogeneous(xp.concatenate([rot, eye[..., :, None]], axis=-1))
 
 
-def aim_pose_encoding(pose_encoding: Array, point: Array, eps: float = 1e-6) -> Array:
+def aim_pose_encoding(pose_encoding: Array, point: Array, centre: Array | None = None, eps: float = 1e-6
+                      ) -> Array:
   """Turns the cameras of `absT_quaR_FoV` encodings `[..., 9]` to look at `point` `[..., 3]` (world).
 
-  The camera centre C = -R^T t and the FoV are kept; the new optical axis z runs from C to the point,
-  x = y_old x z keeps the image's "down" as near the old one as a camera looking along z allows, and
-  y = z x x. The translation is re-derived, t = -R C. Undefined when the old down axis is along z.
+  The camera centre C = -R^T t (or `centre` `[..., 3]`, moving the camera there) and the FoV are kept; the
+  new optical axis z runs from C to the point, x = y_old x z keeps the image's "down" as near the old one as
+  a camera looking along z allows, and y = z x x. The translation is re-derived, t = -R C. Undefined when
+  the old down axis is along z.
   """
   xp = array_namespace(pose_encoding, point)
   enc, p = _as_float(xp, pose_encoding), _as_float(xp, point)
   rot = quat_to_mat(enc[..., 3:7])  # world-to-camera: rows are the camera axes in world coordinates
-  centre = -(xp.swapaxes(rot, -1, -2) @ enc[..., 0:3, None])[..., 0]
+  if centre is None:
+    centre = -(xp.swapaxes(rot, -1, -2) @ enc[..., 0:3, None])[..., 0]
+  centre = _as_float(xp, centre)
   unit = lambda v: v / xp.maximum(xp.sqrt(xp.sum(v * v, axis=-1, keepdims=True)), eps)
   z = unit(p - centre)
   x = unit(xp.cross(rot[..., 1, :], z))

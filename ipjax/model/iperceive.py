@@ -133,12 +133,8 @@ def aim_target(pose_enc: Array, point: Array, vis: Array, approach: float = 0.0)
     src = jnp.where(vis[:, 0] > AIM_VISIBILITY, 0, jnp.argmax(vis, axis=1)).astype(jnp.int32)
   p = jnp.take_along_axis(point, src[:, None, None], axis=1)[:, 0]  # [B, 3]
   v = jnp.take_along_axis(vis, src[:, None], axis=1)[:, 0]  # [B]
-  if approach:
-    eye = approach * p
-    rot = geometry.quat_to_mat(target[:, 3:7])
-    target = jnp.concatenate([-(rot @ eye[:, :, None])[..., 0], target[:, 3:]], axis=-1)
-  aimed = geometry.aim_pose_encoding(target, p)
-  target = jnp.where(v[:, None] > AIM_VISIBILITY, aimed, pose_enc[:, -1].astype(jnp.float32))
+  aimed = geometry.aim_pose_encoding(target, p, centre=approach * p if approach else None)
+  target = jnp.where(v[:, None] > AIM_VISIBILITY, aimed, target)
   return pose_enc.at[:, -1].set(target.astype(pose_enc.dtype))
 
 

@@ -131,23 +131,18 @@ def mask_grounding(mask: np.ndarray, frame: int) -> FrameGrounding | None:
   return FrameGrounding(frame, point, box)
 
 
-def target_masks(sample, object_id: int | None = None) -> np.ndarray:
-  """bool [F-1, H, W]: the target's (or `object_id`'s) pixels in each observed frame (all False without
-  instance masks)."""
+def target_masks(sample) -> np.ndarray:
+  """bool [F-1, H, W]: the target's pixels in each observed frame (all False without instance masks)."""
   obs = sample.num_observed
-  object_id = sample.target_object_id if object_id is None else object_id
-  if sample.instance is None or object_id is None:
+  if sample.instance is None or sample.target_object_id is None:
     return np.zeros((obs,) + sample.frame_size, bool)
-  return np.asarray(sample.instance[:obs]) == object_id
+  return np.asarray(sample.instance[:obs]) == sample.target_object_id
 
 
 def masks_answer(masks: np.ndarray) -> list[FrameGrounding]:
   """The answer entries of per-frame masks bool [F-1, H, W] (frames numbered from 1)."""
   return [g for i, m in enumerate(masks) if (g := mask_grounding(m, i + 1)) is not None]
 
-
-def sample_answer(sample) -> list[FrameGrounding]:
-  return masks_answer(target_masks(sample))
 
 
 MIN_REFERRED_PIXELS = 30  # an object named by an extra referring example covers at least this much of a frame
