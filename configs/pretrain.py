@@ -38,7 +38,10 @@ def get_config(arg: str | None = None):
   c.model.dtype = "float32"
   c.model.remat = "none"
   switches = dict(observed_read_text=True, target_grounding=True, target_aim=True, target_approach=0.3)
-  c.model.iperceive = dict(fusion_layers=(0, 2), vlm_layers=(8, 35), **switches)
+  from configs.vlm_standin import get_config as vlm_standin_config
+  c.vlm_standin = vlm_standin_config(variant)
+  vlm_layers = tuple(c.vlm_standin.kv_layers)  # the stand-in's KV layers, fused whichever VLM gives the KV
+  c.model.iperceive = dict(fusion_layers=(0, 2), vlm_layers=vlm_layers, **switches)
   c.loss.target_centre = True
   c.loss.rotation_sign_invariant = True
   if variant == "tiny":
@@ -46,8 +49,8 @@ def get_config(arg: str | None = None):
     # where the test size's flattened; with ~100 tokens per frame the step costs little more.
     c.model.geometry = dict(embed_dim=64, num_heads=4, dino_heads=4, depth=6, dpt_layers=(1, 3, 4, 5),
                             camera_heads=4)
-    c.model.iperceive = dict(fusion_layers=(0, 3), vlm_layers=(8, 35), **switches)
-  c.vlm.layers = (8, 35)
+    c.model.iperceive = dict(fusion_layers=(0, 3), vlm_layers=vlm_layers, **switches)
+  c.vlm.layers = vlm_layers
   c.vlm.tiny_if_missing = True
   c.synthetic.generate = True
   c.synthetic.dir = "data/synthetic_tiny"
@@ -90,9 +93,7 @@ def get_config(arg: str | None = None):
   # (tests/test_standins_wiring.py turns the smoke stand-ins on).
   c.standin.vlm = c.standin.geometry = variant == "tiny"
   from configs.geometry_standin import standin_section  # imported here: that module imports this one
-  from configs.vlm_standin import get_config as vlm_standin_config
   c.geometry_standin = standin_section(c, variant)
-  c.vlm_standin = vlm_standin_config(variant)
   c.vlm_standin.out = f"data/vlm_standin_{variant}"
   # The main command puts the instruction before the frames, so the frames' KV can say which object the words
   # mean (README "The recipe in miniature"); the smoke variant keeps the paper's order. The stand-in trains on

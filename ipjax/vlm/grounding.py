@@ -270,10 +270,15 @@ def lm_loss(vlm, batch: Mapping[str, jax.Array], logits: jax.Array | None = None
 PROBE = "token_probe."
 
 
-def init_probe(cfg_dict: Mapping) -> dict[str, np.ndarray]:
+def init_probe(cfg_dict: Mapping, categories: int = 0) -> dict[str, np.ndarray]:
+  """The read-outs' zero init: the target score (w [2 * kv_heads * head_dim], b) and, with `categories` > 0,
+  the category classifier (cat_w [2 * kv_heads * head_dim, categories], cat_b)."""
   text = cfg_dict["text_config"]
   dim = 2 * int(text["num_key_value_heads"]) * int(text.get("head_dim") or text["hidden_size"] // text["num_attention_heads"])
-  return {PROBE + "w": np.zeros((dim,), np.float32), PROBE + "b": np.zeros((), np.float32)}
+  out = {PROBE + "w": np.zeros((dim,), np.float32), PROBE + "b": np.zeros((), np.float32)}
+  if categories:
+    out |= {PROBE + "cat_w": np.zeros((dim, categories), np.float32), PROBE + "cat_b": np.zeros((categories,), np.float32)}
+  return out
 
 
 def split_probe(params: Mapping[str, jax.Array]) -> tuple[dict, dict]:
@@ -293,16 +298,49 @@ def token_targets(masks: np.ndarray, grid: np.ndarray, max_frames: int, max_toke
   return out
 
 
-def token_logits(out: Mapping[str, jax.Array], batch: Mapping[str, jax.Array], probe: Mapping[str, jax.Array]
-                 ) -> jax.Array:
-  """float32 [B, S, Ti]: the read-out of each image token's K and V at the last KV layer (`out` of the Flax
-  Qwen3-VL: k, v `[L, B, seq, kv_heads, head_dim]`)."""
-  k, v = out["k"][-1].astype(jnp.float32), out["v"][-1].astype(jnp.float32)
+def _image_token_kv(out: Mapping[str, jax.Array], batch: Mapping[str, jax.Array], layer: int) -> jax.Array:
+  """float32 [B, S, Ti, 2 * kv_heads * head_dim]: each image token's K and V at stored KV layer `layer`
+  (`out` of the Flax Qwen3-VL: k, v `[L, B, seq, kv_heads, head_dim]`)."""
+  k, v = out["k"][layer].astype(jnp.float32), out["v"][layer].astype(jnp.float32)
   b, seq = k.shape[:2]
   feats = jnp.concatenate([k.reshape(b, seq, -1), v.reshape(b, seq, -1)], axis=-1)
   idx = batch["vlm_image_index"]  # [B, S, Ti]
-  g = jnp.take_along_axis(feats, idx.reshape(b, -1)[..., None], axis=1).reshape(idx.shape + (feats.shape[-1],))
-  return g @ probe[PROBE + "w"] + probe[PROBE + "b"]
+  g = jnp.take_along_axis(feats, idx.reshape(b, -1)[..., None], axis=1)
+  return g.reshape(idx.shape + (feats.shape[-1],))
+
+
+def token_categories(semantic: np.ndarray, grid: np.ndarray, max_frames: int, max_tokens: int) -> np.ndarray:
+  """int32 [S, Ti]: the most common semantic id (`ipjax.data.scene.SEMANTIC_ID`) among the pixels each VLM
+  token covers (row-major on the frame's h x w grid, the boxes of `token_target_marker`) of `semantic` [F, H, W]."""
+  out = np.zeros((max_frames, max_tokens), np.int32)
+  for i, sem in enumerate(semantic[:max_frames]):
+    h, w = (int(x) for x in grid[i])
+    hh, ww = sem.shape
+    token = np.minimum(np.arange(hh) * h // hh, h - 1)[:, None] * w + np.minimum(np.arange(ww) * w // ww, w - 1)[None]
+    counts = np.zeros((h * w, int(sem.max()) + 1), np.int64)
+    np.add.at(counts, (token.ravel(), sem.ravel().astype(np.int64)), 1)
+    out[i, :h * w] = counts.argmax(-1)
+  return out
+
+
+def token_logits(out: Mapping[str, jax.Array], batch: Mapping[str, jax.Array], probe: Mapping[str, jax.Array]
+                 ) -> jax.Array:
+  """float32 [B, S, Ti]: the read-out of each image token's K and V at the last KV layer."""
+  return _image_token_kv(out, batch, -1) @ probe[PROBE + "w"] + probe[PROBE + "b"]
+
+
+def category_logits(out: Mapping[str, jax.Array], batch: Mapping[str, jax.Array], probe: Mapping[str, jax.Array]
+                    ) -> jax.Array:
+  """float32 [B, S, Ti, C]: the category read-out of each image token's K and V at the first KV layer, early
+  enough that the layers after it can compare what a token shows with what the words name."""
+  return _image_token_kv(out, batch, 0) @ probe[PROBE + "cat_w"] + probe[PROBE + "cat_b"]
+
+
+def category_loss(logits: jax.Array, batch: Mapping[str, jax.Array]) -> jax.Array:
+  """Mean cross-entropy of each real image token's majority category (`token_category`)."""
+  m = batch["vlm_image_mask"].astype(jnp.float32)
+  nll = -jnp.take_along_axis(jax.nn.log_softmax(logits, -1), batch["token_category"][..., None], -1)[..., 0]
+  return (nll * m).sum() / jnp.maximum(m.sum(), 1.0)
 
 
 def token_loss(logits: jax.Array, batch: Mapping[str, jax.Array]) -> jax.Array:
@@ -315,19 +353,25 @@ def token_loss(logits: jax.Array, batch: Mapping[str, jax.Array]) -> jax.Array:
   return 0.5 * ((bce_pos * pos).sum() / jnp.maximum(pos.sum(), 1.0) + (bce_neg * neg).sum() / jnp.maximum(neg.sum(), 1.0))
 
 
-def standin_loss(params: Mapping[str, jax.Array], module, batch: Mapping[str, jax.Array], token_weight: float
-                 ) -> tuple[jax.Array, dict]:
-  """lm_loss + token_weight * token_loss (one forward), and its parts."""
+def standin_loss(params: Mapping[str, jax.Array], module, batch: Mapping[str, jax.Array], token_weight: float,
+                 category_weight: float = 0.0) -> tuple[jax.Array, dict]:
+  """lm_loss + token_weight * token_loss + category_weight * category_loss (one forward), and its parts."""
   from ipjax.vlm.inloop import model_batch
   vlm_p, probe = split_probe(params)
   vlm = module.merge(vlm_p)
-  if not token_weight:
+  if not token_weight and not category_weight:
     lm, n = lm_loss(vlm, batch)
     return lm, {"lm": lm, "tokens": n}
-  out = vlm(model_batch(batch), return_hidden=True)  # one forward for both losses
+  out = vlm(model_batch(batch), return_hidden=True)  # one forward for all losses
   lm, n = lm_loss(vlm, batch, lm_logits(vlm, batch, out))
-  tok = token_loss(token_logits(out, batch, probe), batch)
-  return lm + token_weight * tok, {"lm": lm, "token": tok, "tokens": n}
+  parts, total = {"lm": lm, "tokens": n}, lm
+  if token_weight:
+    parts["token"] = token_loss(token_logits(out, batch, probe), batch)
+    total = total + token_weight * parts["token"]
+  if category_weight:
+    parts["category"] = category_loss(category_logits(out, batch, probe), batch)
+    total = total + category_weight * parts["category"]
+  return total, parts
 
 
 # ============================================================================ data
@@ -340,6 +384,15 @@ class Split:
   masks: list[np.ndarray]  # bool [F-1, H, W] per sample
   scenes: list[str]
   visible_start: np.ndarray  # bool [N]
+  sample: np.ndarray  # int [N]: which sample of the split each example asks about (referring ones repeat it)
+  own: np.ndarray  # bool [N]: the example is its sample's own instruction (not a referring one)
+
+  def take(self, idx: np.ndarray) -> "Split":
+    """The examples `idx` (int [M]) as a Split."""
+    pick = lambda xs: [xs[i] for i in idx]
+    return Split({k: v[idx] for k, v in self.examples.items()}, {k: v[idx] for k, v in self.prompts.items()},
+                 pick(self.answers), pick(self.masks), pick(self.scenes), self.visible_start[idx],
+                 self.sample[idx], self.own[idx])
 
 
 def load_split(data_dir: str, split: str, layout: Layout, max_entries: int, box: bool = True, limit: int = 0,
@@ -356,10 +409,11 @@ def load_split(data_dir: str, split: str, layout: Layout, max_entries: int, box:
   n = len(src) if not limit else min(limit, len(src))
   rng = np.random.default_rng(seed)
   scene_of: dict = {}
-  ex, pr, answers, masks, scenes = [], [], [], [], []
+  ex, pr, answers, masks, scenes, which = [], [], [], [], [], []
   for i in tqdm(range(n), desc=f"inputs {split}", disable=not progress, leave=False):
     s = src.get(i)
     frames = s.observed_images()[:layout.spec.max_frames]
+    semantic = np.asarray(s.semantic[:len(frames)]) if s.semantic is not None else np.zeros(frames.shape[:3], np.int32)
     asks = [(s.instruction_json(), target_masks(s))]
     if referring:
       if s.scene_id not in scene_of:
@@ -371,13 +425,18 @@ def load_split(data_dir: str, split: str, layout: Layout, max_entries: int, box:
       x = inloop.sample_inputs(frames, instruction, layout.spec)
       x["token_target"] = token_targets(m, x["vlm_image_grid"], layout.spec.max_frames,
                                         layout.spec.max_image_tokens)
+      x["token_category"] = token_categories(semantic, x["vlm_image_grid"], layout.spec.max_frames,
+                                             layout.spec.max_image_tokens)
       ex.append(with_answer(x, format_answer(said), layout))
       pr.append(with_answer(x, None, layout))
       answers.append(ans)
       masks.append(m[:len(frames)])
       scenes.append(s.scene_id)
+      which.append(i)
   vis = np.asarray([bool(a) and a[0].frame == 1 for a in answers])
-  return Split(stack(ex), stack(pr), answers, masks, scenes, vis)
+  which = np.asarray(which)
+  own = np.r_[True, which[1:] != which[:-1]] if len(which) else np.zeros(0, bool)
+  return Split(stack(ex), stack(pr), answers, masks, scenes, vis, which, own)
 
 
 # ============================================================================ training
@@ -408,11 +467,11 @@ def optimizer(cfg, steps: int):
   return make_train_optimizer(o, steps)
 
 
-def make_step(module, tx, token_weight: float = 0.0) -> Callable:
+def make_step(module, tx, token_weight: float = 0.0, category_weight: float = 0.0) -> Callable:
   @jax.jit
   def step(params, opt_state, batch):
     (loss, parts), grads = jax.value_and_grad(
-        lambda p: standin_loss(p, module, batch, token_weight), has_aux=True)(params)
+        lambda p: standin_loss(p, module, batch, token_weight, category_weight), has_aux=True)(params)
     updates, opt_state = tx.update(grads, opt_state, params)
     params = jax.tree.map(lambda a, u: a + u, params, updates)
     return params, opt_state, {"loss": loss, **parts, "grad_norm": _global_norm(grads)}
@@ -431,7 +490,7 @@ def train(module, params: dict, data: Split, cfg, metrics_path: str | None = Non
   tx, schedule = optimizer(cfg, cfg.steps)
   params = {k: jnp.asarray(v) for k, v in params.items()}
   opt_state = tx.init(params)
-  step = make_step(module, tx, float(cfg.get("token_loss", 0.0)))
+  step = make_step(module, tx, float(cfg.get("token_loss", 0.0)), float(cfg.get("category_loss", 0.0)))
   rng = np.random.default_rng(cfg.seed)
   n = len(data.answers)
   rows, t0 = [], time.time()
@@ -448,7 +507,7 @@ def train(module, params: dict, data: Split, cfg, metrics_path: str | None = Non
       params, opt_state, m = step(params, opt_state, batch)
       if (i + 1) % cfg.log_every == 0 or i + 1 == cfg.steps or i == 0:
         row = {"step": i + 1, "loss": float(m["loss"]), "lm_loss": float(m["lm"]),
-               **({"token_loss": float(m["token"])} if "token" in m else {}), "grad_norm": float(m["grad_norm"]),
+               **{f"{k}_loss": float(m[k]) for k in ("token", "category") if k in m}, "grad_norm": float(m["grad_norm"]),
                "lr": float(schedule(i)), "tokens": int(m["tokens"]), "time_s": round(time.time() - t0, 2)}
         rows.append(row)
         bar.set_postfix(loss=f"{row['loss']:.3f}")
@@ -684,7 +743,8 @@ def build(cfg, data_dir: str, out_dir: str, progress: bool = True, log=None) -> 
     t0 = time.time()
     limit_of = lambda sp: cfg.limit if sp == "train" else (cfg.get("eval_limit", 0) or cfg.limit)
     splits = {sp: load_split(data_dir, sp, layout, cfg.max_entries, cfg.answer_box, limit=limit_of(sp),
-                             referring=int(cfg.get("referring", 0)) if sp == "train" else 0, seed=cfg.seed,
+                             referring=int(cfg.get("referring" if sp == "train" else "eval_referring", 0)),
+                             seed=cfg.seed + (sp != "train"),
                              progress=progress)
               for sp in ("train", *cfg.eval_splits)}
     log(f"inputs: {', '.join(f'{k} {len(v.answers)}' for k, v in splits.items())} samples "
@@ -694,7 +754,9 @@ def build(cfg, data_dir: str, out_dir: str, progress: bool = True, log=None) -> 
     os.makedirs(tmp_out)
     t0 = time.time()
     token_weight = float(cfg.get("token_loss", 0.0))
-    start = {**init, **(init_probe(cfg_dict) if token_weight else {})}
+    from ipjax.data.scene import CATEGORIES
+    categories = len(CATEGORIES) if cfg.get("category_loss", 0.0) else 0
+    start = {**init, **(init_probe(cfg_dict, categories) if token_weight or categories else {})}
     params, rows = train(module, start, splits["train"], cfg, os.path.join(tmp_out, "metrics.jsonl"),
                          progress=progress)
     params, probe = split_probe(params)
@@ -707,13 +769,16 @@ def build(cfg, data_dir: str, out_dir: str, progress: bool = True, log=None) -> 
               "step_time_s": round(train_s / max(cfg.steps, 1), 3),
               "first_loss": rows[0]["loss"], "final_loss": rows[-1]["loss"], "splits": {}}
     vis_rate = float(np.mean([bool(a) for a in splits["train"].answers]))
+    # The answers and the instruction probe on the samples' own instructions; the KV read-outs also on the
+    # held-out referring examples (`eval_referring`), which test whether the KV follows the words.
+    own = {sp: s.take(np.flatnonzero(s.own)) for sp, s in splits.items()}
     for sp in cfg.eval_splits:
-      texts = greedy_decode(module, params, splits[sp].prompts, layout, tok, progress=progress)
-      report["splits"][sp] = score(texts, splits[sp], vis_rate)
+      texts = greedy_decode(module, params, own[sp].prompts, layout, tok, progress=progress)
+      report["splits"][sp] = score(texts, own[sp], vis_rate)
       report["splits"][sp]["examples"] = texts[:3]
       if probe:
-        report["splits"][sp].update(token_grounding(module, params, probe, splits[sp].prompts))
-    report["kv_probe"] = kv_probe(module, {"trained": params, "random_init": init}, splits, cfg)
+        report["splits"][sp].update(token_grounding(module, params, probe, splits[sp]))
+    report["kv_probe"] = kv_probe(module, {"trained": params, "random_init": init}, own, cfg)
     for f in os.listdir(hf):
       shutil.move(os.path.join(hf, f), os.path.join(tmp_out, f))
     with open(os.path.join(tmp_out, "grounding_report.json"), "w") as f:
@@ -727,24 +792,48 @@ def build(cfg, data_dir: str, out_dir: str, progress: bool = True, log=None) -> 
   return report
 
 
-def token_grounding(module, params, probe, prompts: Mapping[str, np.ndarray], batch_size: int = 16) -> dict:
-  """How well the frames' stored KV (last KV layer, through the trained read-out) marks the target's
-  tokens on held-out samples: ROC AUC over real image tokens (0.5 = chance), and the target tokens' share."""
+def token_grounding(module, params, probe, data: Split, batch_size: int = 16) -> dict:
+  """How well the frames' stored KV (through the trained read-outs) marks the target's tokens on held-out
+  samples. Over the samples' own instructions: ROC AUC over real image tokens (0.5 = chance) and the target
+  tokens' share; with the category read-out, its accuracy on each token's majority category and the most
+  common category's share (chance). With referring examples in `data`, the words' part: over pairs of
+  examples on the same frames naming different objects, how often a token of the first one's target scores
+  higher under the first one's words than under the second's (0.5: the KV ignores the words)."""
   from ipjax.vlm.inloop import model_batch
+  read_outs = {h: f for h, key, f in (("target", PROBE + "w", token_logits),
+                                      ("category", PROBE + "cat_w", category_logits)) if key in probe}
 
   @jax.jit
   def logits(p, q, batch):
-    return token_logits(module.merge(p)(model_batch(batch)), batch, q)
+    out = module.merge(p)(model_batch(batch))
+    return {h: f(out, batch, q) for h, f in read_outs.items()}
 
+  prompts = data.prompts
   n, scores = len(prompts["vlm_input_ids"]), []
   keep = {k: v for k, v in prompts.items() if k.startswith("vlm_")}
   for s in range(0, n, batch_size):
     idx = np.arange(s, s + batch_size) % n
-    scores.append(np.asarray(logits(params, probe, {k: v[idx] for k, v in keep.items()})))
-  z = np.concatenate(scores)[:n]
-  m = prompts["vlm_image_mask"].astype(bool)
-  return {"token_auc": roc_auc(z[m], prompts["token_target"][m] > 0.5),
-          "token_target_share": float(prompts["token_target"][m].mean())}
+    scores.append(logits(params, probe, {k: v[idx] for k, v in keep.items()}))
+  z = {h: np.concatenate([np.asarray(b[h]) for b in scores])[:n] for h in read_outs}
+  real = prompts["vlm_image_mask"].astype(bool)
+  m = real & data.own[:, None, None]
+  out = {}
+  if "target" in z:
+    y = prompts["token_target"] > 0.5
+    out |= {"token_auc": roc_auc(z["target"][m], y[m]), "token_target_share": float(y[m].mean())}
+    wins, pairs = 0.0, 0
+    for i in range(n):
+      for j in np.flatnonzero(data.sample == data.sample[i]):
+        sel = real[i] & y[i] & ~y[j]
+        d = z["target"][i][sel] - z["target"][j][sel]
+        wins, pairs = wins + (d > 0).sum() + 0.5 * (d == 0).sum(), pairs + int(sel.sum())
+    if pairs:
+      out |= {"words_auc": float(wins / pairs), "words_token_pairs": pairs}
+  if "category" in z:
+    truth = prompts["token_category"][m]
+    out |= {"category_accuracy": float(np.mean(z["category"][m].argmax(-1) == truth)),
+            "category_majority_share": float(np.bincount(truth).max() / len(truth))}
+  return out
 
 
 def roc_auc(score: np.ndarray, label: np.ndarray) -> float:
@@ -799,6 +888,12 @@ def format_report(rep: dict) -> str:
     if "token_auc" in r:
       lines.append(f"    {'target tokens (KV) AUC':24s} {r['token_auc']:6.3f}   chance 0.500 "
                    f"(target tokens {r['token_target_share']:.3f} of all)")
+    if "words_auc" in r:
+      lines.append(f"    {'words (KV) AUC':24s} {r['words_auc']:6.3f}   chance 0.500 (own target's tokens under its "
+                   f"words vs another object's, {r['words_token_pairs']} pairs)")
+    if "category_accuracy" in r:
+      lines.append(f"    {'token category (KV) acc':24s} {r['category_accuracy']:6.3f}   chance (majority) "
+                   f"{r['category_majority_share']:.3f}")
   p = rep["kv_probe"]
   lines.append(f"  KV probe (instruction tokens, layers {p['layers']}, {p['samples']} samples, cross-fitted by "
                f"scene): start visible {p.get('start_visible_trained', float('nan')):.3f} (random init "
