@@ -109,25 +109,30 @@ def test_steps_reduce_the_loss_and_the_export_matches_in_transformers(tiny, batc
   module, params = flax_model(tiny)
   with open(os.path.join(tiny, "config.json")) as f:
     cfg_dict = json.load(f)
-  params = {**params, **{k: jnp.asarray(v) for k, v in g.init_probe(cfg_dict).items()}}
+  ex["token_category"] = np.zeros(ex["vlm_image_mask"].shape, np.int32)
+  ex["token_category"][:, :, 1::2] = 4  # every other token "shows a table", the rest "nothing"
+  params = {**params, **{k: jnp.asarray(v) for k, v in g.init_probe(cfg_dict, categories=21).items()}}
   cfg = small_cfg(lr=3e-3, warmup_steps=1, steps=6)
   tx, _ = g.optimizer(cfg, cfg.steps)
-  step = g.make_step(module, tx, token_weight=1.0)
+  step = g.make_step(module, tx, token_weight=1.0, category_weight=0.5)
   state = tx.init(params)
-  losses, lm, tok = [], [], []
+  losses, lm, tok, cat = [], [], [], []
   for _ in range(cfg.steps):
     params, state, m = step(params, state, ex)
     losses.append(float(m["loss"]))
     lm.append(float(m["lm"]))
     tok.append(float(m["token"]))
+    cat.append(float(m["category"]))
   np.testing.assert_allclose(tok[0], np.log(2.0), rtol=1e-5)
-  np.testing.assert_allclose(losses[0], lm[0] + tok[0], rtol=1e-5)
+  np.testing.assert_allclose(cat[0], np.log(21.0), rtol=1e-5)  # zero read-out: uniform over 21 categories
+  np.testing.assert_allclose(losses[0], lm[0] + tok[0] + 0.5 * cat[0], rtol=1e-5)
+  assert all(b < a for a, b in zip(cat, cat[1:])), cat
   assert losses[-1] < 0.9 * losses[0] and all(b < a for a, b in zip(losses, losses[1:])), losses
   # The read-out starts at zero, so at first only it moves (the VLM's token gradient is zero): the token loss
   # falls slowly but every step.
   assert lm[-1] < 0.9 * lm[0] and all(b < a for a, b in zip(tok, tok[1:])), (lm, tok)
   params, probe = g.split_probe(params)
-  assert set(probe) == {g.PROBE + "w", g.PROBE + "b"}
+  assert set(probe) == {g.PROBE + k for k in ("w", "b", "cat_w", "cat_b")}
   out = str(tmp_path / "hf")
   g.export(params, cfg_dict, tiny, out)
   logits = np.asarray(jax.jit(lambda p, b: g.lm_logits(module.merge(p), b))(params, ex))
@@ -228,7 +233,29 @@ def test_token_targets_mark_the_tokens_over_the_target_and_auc_counts_pairs():
   assert g.roc_auc(np.array([0.5, 0.5, 0.2]), np.array([0, 1, 1])) == 0.25
 
 
-def test_referring_examples_name_other_seen_objects_unambiguously(tmp_path):
+def test_token_categories_take_the_most_common_id_of_each_tokens_box():
+  sem = np.full((1, H, W), 2, np.int32)  # wall
+  sem[0, 40:64, 96:128] = 5  # a chair over 24 of token (1, 3)'s 32 rows (grid 3 x 4: 32 x 32 pixels a token)
+  sem[0, 0:10, 0:10] = 7  # a bed corner in token (0, 0): 100 of its 1024 pixels
+  t = g.token_categories(sem, np.array([[3, 4]]), max_frames=2, max_tokens=12)
+  assert t.dtype == np.int32 and t[0].tolist() == [2] * 7 + [5] + [2] * 4 and not t[1].any()
+
+
+def test_words_auc_is_one_when_the_scores_follow_the_words_and_half_when_they_ignore_them():
+  """Two examples on the same frames naming objects on different tokens, and a third on other frames."""
+  target = np.zeros((3, 1, 4), bool)
+  target[0, 0, 0] = target[1, 0, 2] = target[2, 0, 1] = True
+  real, sample = np.ones_like(target), np.array([0, 0, 1])
+  follows = target.astype(np.float32)
+  assert g.words_auc(follows, target, real, sample) == (1.0, 2)  # one token each way; sample 1 has no pair
+  ignores = np.broadcast_to(np.array([[[0.9, 0.1, 0.8, 0.3]]]), target.shape)  # the frames' objectness only
+  assert g.words_auc(ignores, target, real, sample) == (0.5, 2)
+  assert g.words_auc(1.0 - follows, target, real, sample)[0] == 0.0
+  real[1, 0, 2] = False  # a padding token is not counted
+  assert g.words_auc(follows, target, real, sample) == (1.0, 1)
+
+
+def test_referring_examples_name_other_seen_objects_unambiguously(tiny, tmp_path):
   """Extra training examples (configs/vlm_standin.py `referring`): each names, by its own words, an object
   other than the target that covers at least MIN_REFERRED_PIXELS of the observed frames, and its masks are
   exactly that object's pixels; no object whose words fit another one in the scene."""
@@ -252,3 +279,21 @@ def test_referring_examples_name_other_seen_objects_unambiguously(tmp_path):
         assert base_words(by_id[oid]) in json.loads(text)["text"] and not ambiguous(by_id[oid], scene)
         made += 1
   assert made >= 3
+  # In a loaded split they follow their sample's own example, on the same frames (`own`, `sample`, `take`).
+  layout = g.make_layout(tiny, small_cfg(max_text_tokens=160, max_answer_tokens=160))  # byte-level tokenizer
+  sp = g.load_split(data, "train", layout, 1, referring=2, seed=0, progress=False)
+  n = len(records.open_split(data, "train"))
+  assert sp.own.sum() == n and sp.sample[sp.own].tolist() == list(range(n)) and len(sp.own) > n
+  i = int(np.flatnonzero(~sp.own)[0])
+  j = int(np.flatnonzero(sp.own & (sp.sample == sp.sample[i]))[0])
+  assert j < i and not np.array_equal(sp.masks[i], sp.masks[j])
+  np.testing.assert_array_equal(sp.prompts["vlm_pixel_values"][i], sp.prompts["vlm_pixel_values"][j])
+  own = sp.take(np.flatnonzero(sp.own))
+  assert len(own.answers) == n and own.own.all() and own.examples["vlm_input_ids"].shape[0] == n
+
+
+def test_cli_overrides_fail_with_one_line(tmp_path, capsys):
+  for bad in ("nosuch=1", "steps", "steps=[", "steps='many'"):
+    assert g.main(["--data", str(tmp_path), "--out", str(tmp_path / "o"), "--set", bad]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: --set {bad}:") and "\n" not in err, err

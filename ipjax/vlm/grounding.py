@@ -37,6 +37,7 @@ instruction tokens' stored KV). `ensure_vlm_standin` does nothing when those out
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
 import json
 import math
@@ -821,19 +822,27 @@ def token_grounding(module, params, probe, data: Split, batch_size: int = 16) ->
   if "target" in z:
     y = prompts["token_target"] > 0.5
     out |= {"token_auc": roc_auc(z["target"][m], y[m]), "token_target_share": float(y[m].mean())}
-    wins, pairs = 0.0, 0
-    for i in range(n):
-      for j in np.flatnonzero(data.sample == data.sample[i]):
-        sel = real[i] & y[i] & ~y[j]
-        d = z["target"][i][sel] - z["target"][j][sel]
-        wins, pairs = wins + (d > 0).sum() + 0.5 * (d == 0).sum(), pairs + int(sel.sum())
+    auc, pairs = words_auc(z["target"], y, real, data.sample)
     if pairs:
-      out |= {"words_auc": float(wins / pairs), "words_token_pairs": pairs}
+      out |= {"words_auc": auc, "words_token_pairs": pairs}
   if "category" in z:
     truth = prompts["token_category"][m]
     out |= {"category_accuracy": float(np.mean(z["category"][m].argmax(-1) == truth)),
             "category_majority_share": float(np.bincount(truth).max() / len(truth))}
   return out
+
+
+def words_auc(score: np.ndarray, target: np.ndarray, real: np.ndarray, sample: np.ndarray) -> tuple[float, int]:
+  """(P(score_i > score_j), number of pairs) over image tokens that show example i's target and not example
+  j's, for examples i != j on the same frames (`sample` int [N] equal), ties counting half: 0.5 when the
+  scores ignore the words. score float [N, S, Ti], target and real bool [N, S, Ti]."""
+  wins, pairs = 0.0, 0
+  for i in range(len(score)):
+    for j in np.flatnonzero(sample == sample[i]):
+      sel = real[i] & target[i] & ~target[j]
+      d = score[i][sel] - score[j][sel]
+      wins, pairs = wins + (d > 0).sum() + 0.5 * (d == 0).sum(), pairs + int(sel.sum())
+  return (float(wins / pairs) if pairs else float("nan")), pairs
 
 
 def roc_auc(score: np.ndarray, label: np.ndarray) -> float:
@@ -925,6 +934,8 @@ def main(argv: Sequence[str] | None = None) -> int:
   ap.add_argument("--config", default="configs/vlm_standin.py:tiny", help="FILE.py[:VARIANT]")
   ap.add_argument("--data", required=True, help="built-in synthetic data folder (ipjax.data.synthetic)")
   ap.add_argument("--out", required=True, help="folder to write the HF stand-in into")
+  ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                  help="override a config field with a Python literal (repeatable), e.g. --set steps=400")
   ap.add_argument("--no-progress", action="store_true")
   args = ap.parse_args(argv)
   try:
@@ -932,6 +943,15 @@ def main(argv: Sequence[str] | None = None) -> int:
   except (OSError, ValueError, AttributeError) as e:
     print(f"error: --config {args.config}: {e}", file=sys.stderr)
     return 2
+  for item in args.set:
+    key, sep, value = item.partition("=")
+    try:
+      if not sep or key not in cfg:
+        raise ValueError("want KEY=VALUE with KEY one of the config's fields")
+      cfg[key] = ast.literal_eval(value)
+    except (ValueError, TypeError, SyntaxError) as e:
+      print(f"error: --set {item}: {e}", file=sys.stderr)
+      return 2
   if not os.path.isfile(os.path.join(args.data, "manifest.json")):
     print(f"error: --data {args.data}: no manifest.json (not a synthetic data folder)", file=sys.stderr)
     return 2
