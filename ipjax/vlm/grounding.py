@@ -199,6 +199,10 @@ def example(frames: np.ndarray, instruction: str, answer: str | None, layout: La
   return with_answer(inloop.sample_inputs(frames, instruction, layout.spec), answer, layout)
 
 
+ANSWER_KEYS = ("vlm_input_ids", "vlm_attention_mask", "vlm_position_ids", "loss_mask", "answer_start",
+               "answer_limit")  # what `with_answer` writes; the rest of an example does not depend on the answer
+
+
 def with_answer(x: Mapping[str, np.ndarray], answer: str | None, layout: Layout) -> dict[str, np.ndarray]:
   """`inloop.sample_inputs` output x with the assistant turn appended after the prompt, and
 
@@ -429,7 +433,7 @@ def load_split(data_dir: str, split: str, layout: Layout, max_entries: int, box:
       x["token_category"] = token_categories(semantic, x["vlm_image_grid"], layout.spec.max_frames,
                                              layout.spec.max_image_tokens)
       ex.append(with_answer(x, format_answer(said), layout))
-      pr.append(with_answer(x, None, layout))
+      pr.append({k: v for k, v in with_answer(x, None, layout).items() if k in ANSWER_KEYS})
       answers.append(ans)
       masks.append(m[:len(frames)])
       scenes.append(s.scene_id)
@@ -437,7 +441,12 @@ def load_split(data_dir: str, split: str, layout: Layout, max_entries: int, box:
   vis = np.asarray([bool(a) and a[0].frame == 1 for a in answers])
   which = np.asarray(which)
   own = np.r_[True, which[1:] != which[:-1]] if len(which) else np.zeros(0, bool)
-  return Split(stack(ex), stack(pr), answers, masks, scenes, vis, which, own)
+  examples = stack(ex)
+  del ex
+  # The header-only prompts share every array but the answer's with the examples (the frames' pixels are
+  # most of the memory: ~1.8 MB an example at the main command's size).
+  prompts = {**{k: v for k, v in examples.items() if k not in ANSWER_KEYS}, **stack(pr)}
+  return Split(examples, prompts, answers, masks, scenes, vis, which, own)
 
 
 # ============================================================================ training
