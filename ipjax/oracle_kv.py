@@ -41,14 +41,21 @@ def _codes(layers: int, heads: int, dim: int, n: int) -> np.ndarray:
   return np.random.default_rng(SEED).standard_normal((n, layers, heads, dim)).astype(np.float32)
 
 
-def token_target_marker(instance: np.ndarray, target_id: int, grid: tuple[int, int]) -> np.ndarray:
-  """`instance [F, H, W]` -> `[F, h*w]` bool: VLM token (r, c) covers rows [r H/h, (r+1) H/h) and columns
-  [c W/w, (c+1) W/w) of the stored frame (row-major tokens); True where that box holds a target pixel."""
-  f, hh, ww = instance.shape
-  h, w = grid
+def pixel_tokens(frame_size: tuple[int, int], grid: tuple[int, int]) -> np.ndarray:
+  """int [H, W]: the row-major VLM token of each pixel: token (r, c) of an h x w grid covers rows
+  [r H/h, (r+1) H/h) and columns [c W/w, (c+1) W/w) of the stored frame."""
+  (hh, ww), (h, w) = frame_size, grid
   rows = np.minimum(np.arange(hh) * h // hh, h - 1)
   cols = np.minimum(np.arange(ww) * w // ww, w - 1)
-  token = rows[:, None] * w + cols[None, :]  # [H, W] token index of each pixel
+  return rows[:, None] * w + cols[None, :]
+
+
+def token_target_marker(instance: np.ndarray, target_id: int, grid: tuple[int, int]) -> np.ndarray:
+  """`instance [F, H, W]` -> `[F, h*w]` bool: True where a VLM token's box (`pixel_tokens`) holds a target
+  pixel."""
+  f = instance.shape[0]
+  h, w = grid
+  token = pixel_tokens(instance.shape[1:], grid)
   hit = np.zeros((f, h * w), bool)
   for i in range(f):
     hit[i, np.unique(token[instance[i] == target_id])] = True

@@ -316,12 +316,12 @@ def _image_token_kv(out: Mapping[str, jax.Array], batch: Mapping[str, jax.Array]
 
 def token_categories(semantic: np.ndarray, grid: np.ndarray, max_frames: int, max_tokens: int) -> np.ndarray:
   """int32 [S, Ti]: the most common semantic id (`ipjax.data.scene.SEMANTIC_ID`) among the pixels each VLM
-  token covers (row-major on the frame's h x w grid, the boxes of `token_target_marker`) of `semantic` [F, H, W]."""
+  token covers (`oracle_kv.pixel_tokens`, as the target marker) of `semantic` [F, H, W]."""
+  from ipjax.oracle_kv import pixel_tokens
   out = np.zeros((max_frames, max_tokens), np.int32)
   for i, sem in enumerate(semantic[:max_frames]):
     h, w = (int(x) for x in grid[i])
-    hh, ww = sem.shape
-    token = np.minimum(np.arange(hh) * h // hh, h - 1)[:, None] * w + np.minimum(np.arange(ww) * w // ww, w - 1)[None]
+    token = pixel_tokens(sem.shape, (h, w))
     counts = np.zeros((h * w, int(sem.max()) + 1), np.int64)
     np.add.at(counts, (token.ravel(), sem.ravel().astype(np.int64)), 1)
     out[i, :h * w] = counts.argmax(-1)
@@ -419,6 +419,7 @@ def load_split(data_dir: str, split: str, layout: Layout, max_entries: int, box:
     s = src.get(i)
     frames = s.observed_images()[:layout.spec.max_frames]
     semantic = np.asarray(s.semantic[:len(frames)]) if s.semantic is not None else np.zeros(frames.shape[:3], np.int32)
+    categories = None  # the frames' token categories: the same for every example on these frames
     asks = [(s.instruction_json(), target_masks(s))]
     if referring:
       if s.scene_id not in scene_of:
@@ -430,8 +431,10 @@ def load_split(data_dir: str, split: str, layout: Layout, max_entries: int, box:
       x = inloop.sample_inputs(frames, instruction, layout.spec)
       x["token_target"] = token_targets(m, x["vlm_image_grid"], layout.spec.max_frames,
                                         layout.spec.max_image_tokens)
-      x["token_category"] = token_categories(semantic, x["vlm_image_grid"], layout.spec.max_frames,
-                                             layout.spec.max_image_tokens)
+      if categories is None:
+        categories = token_categories(semantic, x["vlm_image_grid"], layout.spec.max_frames,
+                                      layout.spec.max_image_tokens)
+      x["token_category"] = categories
       ex.append(with_answer(x, format_answer(said), layout))
       pr.append({k: v for k, v in with_answer(x, None, layout).items() if k in ANSWER_KEYS})
       answers.append(ans)
