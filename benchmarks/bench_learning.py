@@ -17,7 +17,7 @@ another case's instruction (`--other-instruction`):
 | standins | the semantics stand-in | the geometry stand-in (VGGT pre-trained) |
 
 The :tiny recipe's own switches stay as they are in every rung but oracle_text, which turns `target_aim` (and
-so `target_approach`) off: they replace the camera head's pose where a frame sees the target, and that rung
+so `target_stand`, `target_aim_always`) off: they replace the camera head's target pose, and that rung
 tests whether the camera head itself gets the instruction KV's pose (`--switches` adds overrides to all).
 Per rung the table gives the last logged train losses (heatmap, visibility, coord, camera), e_r and F1 of
 the model and of the start pose, and the paired differences (model - start, model - another
@@ -44,7 +44,8 @@ RUNGS = {
     "oracle_image_geometry": ["--config.standin.vlm=False", "--config.standin.geometry=True",
                               "--config.oracle_kv=image"],
     "oracle_text": ["--config.standin.vlm=False", "--config.standin.geometry=False", "--config.oracle_kv=text",
-                    "--config.model.iperceive.target_aim=False", "--config.model.iperceive.target_approach=0.0"],
+                    "--config.model.iperceive.target_aim=False", "--config.model.iperceive.target_stand=camera_head",
+                    "--config.model.iperceive.target_aim_always=False"],
     "standin_vlm": ["--config.standin.vlm=True", "--config.standin.geometry=False"],
     "standins": ["--config.standin.vlm=True", "--config.standin.geometry=True"],
 }

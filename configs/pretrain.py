@@ -29,15 +29,17 @@ def get_config(arg: str | None = None):
   if variant not in ("tiny", "smoke"):
     raise ValueError(f"unknown variant {variant!r}: use '', tiny or smoke")
 
-  # The paper's architecture and losses, with six switches on (README "The recipe in miniature" has their
-  # ablation): observed frames also read the instruction, the target camera token reads the grounding
-  # heads' answer, the target camera looks at the grounded point when a frame sees the target and stands
-  # 0.3 of the way there from the start camera, the target's translation loss is on its camera centre, and
-  # the rotation loss does not tell q from -q (targets behind the start camera).
+  # The paper's architecture and losses, with switches on (README "The recipe in miniature" has their
+  # ablation): observed frames also read the instruction; the target camera stays at the start camera and
+  # turns to the grounded point (the start frame's when it sees the target, else that of the frame that sees
+  # it best; always, whatever the visibility): the box-aware "face the target" baseline with the model's own
+  # grounding for the box. The loss switches (the target's translation loss on its camera centre, a rotation
+  # loss blind to q vs -q) shape the camera head's target pose where target_aim is off (bench_learning's
+  # oracle_text rung).
   c.model.size = "tiny"
   c.model.dtype = "float32"
   c.model.remat = "none"
-  switches = dict(observed_read_text=True, target_grounding=True, target_aim=True, target_approach=0.3)
+  switches = dict(observed_read_text=True, target_aim=True, target_stand="start", target_aim_always=True)
   from configs.vlm_standin import get_config as vlm_standin_config
   c.vlm_standin = vlm_standin_config(variant)
   vlm_layers = tuple(c.vlm_standin.kv_layers)  # the stand-in's KV layers, fused whichever VLM gives the KV

@@ -31,8 +31,9 @@ mask_logits [B, S+1, H, W], layers {layer: [B, S+1, P, 2C]}, frame_mask [B, S+1]
 Switches beyond the paper (IPerceiveConfig): `observed_read_text`, the observed frames' semantic tokens
 read the instruction after their image KV, through the same fusion layer; `target_grounding`, the target
 frame's camera token gets an MLP of the grounding cue (`grounding_cue`) before the camera head;
-`target_aim`, the target camera is turned to look at the start frame's grounded point (`aim_target`), and with
-`target_approach` also moved toward it from the start camera.
+`target_aim`, the target camera is turned to look at a frame's grounded point (`aim_target`), standing at its
+own centre or (`target_stand`) the start camera's, moved `target_approach` toward the point; with
+`target_aim_always` wherever the frames' visibility is.
 
 Everything runs in float32, written from the architecture as the Flax docstrings state it (not by
 translating the Flax code line by line), so that the parity tests compare two implementations.
@@ -322,28 +323,29 @@ def _rot_to_quat_xyzw(r: torch.Tensor) -> torch.Tensor:
   return torch.where(q[..., 3:] < 0, -q, q)
 
 
-def aim_target(pose_enc: torch.Tensor, points: torch.Tensor, vis: torch.Tensor, approach: float = 0.0
-               ) -> torch.Tensor:
-  """pose_enc [B, S+1, 9] with the target's camera (last) turned about its centre C to look at a frame's
-  grounded point (points [B, S, 3]) where that frame's vis [B, S] > 0.5: z = unit(point - C),
-  x = unit(y_old x z), y = z x x, t = -R C (cfg.target_aim). The frame is the start frame; with
-  approach > 0 (cfg.target_approach) the start frame if it sees the target, else the most visible one, and
-  C = approach * point (the start camera is the origin)."""
+def aim_target(pose_enc: torch.Tensor, points: torch.Tensor, vis: torch.Tensor, approach: float = 0.0,
+               stand: str = "camera_head", always: bool = False) -> torch.Tensor:
+  """pose_enc [B, S+1, 9] with the target's camera (last) turned to look at a frame's grounded point
+  (points [B, S, 3]) where that frame's vis [B, S] > 0.5 (everywhere with `always`, cfg.target_aim_always):
+  z = unit(point - C), x = unit(y_old x z), y = z x x, t = -R C (cfg.target_aim). stand "camera_head"
+  (cfg.target_stand): C the camera's own centre, the frame the start frame (unless `always`). stand "start":
+  the start frame if it sees the target, else the most visible one, and C = approach * point
+  (cfg.target_approach; the start camera is the origin)."""
   enc = pose_enc[:, -1].float()
   rows = torch.arange(points.shape[0])
   frame = torch.zeros_like(rows)
-  if approach:
+  if stand == "start" or always:
     frame = torch.where(vis[:, 0] > AIM_VISIBILITY, frame, vis.argmax(dim=1))
   point, vis = points.detach()[rows, frame], vis.detach()[rows, frame]
   rot = _quat_xyzw_to_rot(enc[:, 3:7])  # world-to-camera
-  centre = approach * point if approach else -(rot.transpose(-1, -2) @ enc[:, :3, None])[..., 0]
+  centre = approach * point if stand == "start" else -(rot.transpose(-1, -2) @ enc[:, :3, None])[..., 0]
   unit = lambda v: v / v.norm(dim=-1, keepdim=True).clamp(min=1e-6)
   z = unit(point - centre)
   x = unit(torch.cross(rot[:, 1], z, dim=-1))
   new_rot = torch.stack([x, torch.cross(z, x, dim=-1), z], dim=-2)
   aimed = torch.cat([-(new_rot @ centre[..., None])[..., 0], _rot_to_quat_xyzw(new_rot), enc[:, 7:9]], -1)
   out = pose_enc.clone()
-  out[:, -1] = torch.where(vis[:, None] > AIM_VISIBILITY, aimed, enc).to(pose_enc.dtype)
+  out[:, -1] = (aimed if always else torch.where(vis[:, None] > AIM_VISIBILITY, aimed, enc)).to(pose_enc.dtype)
   return out
 
 
@@ -491,7 +493,9 @@ class IPerceiveReference(VGGTReference):
       poses = self.camera_head(camera_in, full_mask)
       if self.model_cfg.target_aim:  # grounded points, start-camera frame
         target_3d, vis = grounded_points(out["grounding"], out["world_points"], frame_mask)
-        poses = [aim_target(p, target_3d, vis, self.model_cfg.target_approach) for p in poses]
+        c = self.model_cfg
+        poses = [aim_target(p, target_3d, vis, c.target_approach, c.target_stand, c.target_aim_always)
+                 for p in poses]
       out.update(pose_enc_list=poses, pose_enc=poses[-1], target_pose_enc=poses[-1][:, -1])
     return out
 

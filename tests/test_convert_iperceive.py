@@ -29,7 +29,7 @@ from ipjax.model.iperceive import IPerceive
 
 TINY = IPerceiveConfig.tiny()
 SWITCHES = IPerceiveConfig.tiny(observed_read_text=True, target_grounding=True, target_aim=True,
-                                target_approach=0.3)  # :tiny
+                                target_stand="start", target_approach=0.3)  # every switch on
 
 
 def numpy_sd(sd: dict) -> dict[str, np.ndarray]:

@@ -207,12 +207,30 @@ def test_target_aim_turns_only_the_target_camera_toward_the_start_frames_grounde
     assert np.allclose(cam[on, :2], 0, atol=1e-4) and np.all(cam[on, 2] > 0), it
   with pytest.raises(ValueError, match="target_aim needs"):
     IPerceiveConfig.tiny(target_aim=True, grounding_head=False)
-  for bad in (dict(target_approach=0.3), dict(target_aim=True, target_approach=1.0)):
+  for bad in (dict(target_approach=0.3), dict(target_aim=True, target_approach=0.3),
+              dict(target_aim=True, target_stand="start", target_approach=1.0)):
     with pytest.raises(ValueError, match="target_approach"):
       IPerceiveConfig.tiny(**bad)
-  # target_approach: the same model's target camera stands 0.3 of the way from the start camera (the origin)
-  # to the start frame's grounded point, and still looks at it.
-  aimed.cfg = dataclasses.replace(aimed.cfg, target_approach=0.3)
+  for bad in (dict(target_stand="start"), dict(target_aim_always=True)):
+    with pytest.raises(ValueError, match="need target_aim"):
+      IPerceiveConfig.tiny(**bad)
+  with pytest.raises(ValueError, match="target_stand must be"):
+    IPerceiveConfig.tiny(target_aim=True, target_stand="behind")
+  # target_aim_always: with nothing seen (visibility logit -6) the camera still turns to the start frame's
+  # point (the start frame's, as every frame's visibility is the same), about its own centre.
+  aimed.cfg = dataclasses.replace(aimed.cfg, target_aim_always=True)
+  aimed.grounding_head.visibility.bias.set_value(jax.numpy.asarray([-6.0]))
+  d = FORWARD(aimed, images, mask, kv)
+  unseen, _ = (np.asarray(x) for x in grounded_points(d["grounding"], d["world_points"], mask))
+  w2c, _ = geometry.pose_encoding_to_extri_intri(np.asarray(d["pose_enc"])[:, -1].astype(np.float64), (H, W))
+  np.testing.assert_allclose(geometry.camera_centers(w2c), geometry.camera_centers(
+      geometry.pose_encoding_to_extri_intri(np.asarray(a["pose_enc"])[:, -1].astype(np.float64), (H, W))[0]),
+      atol=1e-4)
+  cam = geometry.transform_points(w2c, unseen[:, 0, None].astype(np.float64))[:, 0]
+  assert np.allclose(cam[:, :2], 0, atol=1e-4) and np.all(cam[:, 2] > 0)
+  # target_stand "start" with target_approach: the same model's target camera stands 0.3 of the way from the
+  # start camera (the origin) to the start frame's grounded point, and still looks at it.
+  aimed.cfg = dataclasses.replace(aimed.cfg, target_stand="start", target_approach=0.3, target_aim_always=False)
   aimed.grounding_head.visibility.bias.set_value(jax.numpy.asarray([6.0]))
   c = FORWARD(aimed, images, mask, kv)
   np.testing.assert_array_equal(np.asarray(c["world_points"]), np.asarray(b["world_points"]))
@@ -220,3 +238,4 @@ def test_target_aim_turns_only_the_target_camera_toward_the_start_frames_grounde
   np.testing.assert_allclose(geometry.camera_centers(w2c), 0.3 * point[:, 0], atol=1e-4)
   cam = geometry.transform_points(w2c, point[:, 0, None].astype(np.float64))[:, 0]
   assert np.allclose(cam[:, :2], 0, atol=1e-4) and np.all(cam[:, 2] > 0)
+

@@ -53,7 +53,7 @@ TINY = IPerceiveConfig.tiny()
 GQA = IPerceiveConfig.tiny(fusion_query_heads=4, semantic_pool=2)
 LINEAR = IPerceiveConfig.tiny(fusion="linear")
 SWITCHES = IPerceiveConfig.tiny(observed_read_text=True, target_grounding=True, target_aim=True,
-                                target_approach=0.3)  # :tiny
+                                target_stand="start", target_approach=0.3)  # every switch on
 CASES = {
     "one_frame": Case("one_frame", TINY, (84, 112), ((True,),), (((3, 4),),), (5,)),
     "three_frames_padded": Case("three_frames_padded", TINY, (84, 112),
@@ -245,13 +245,15 @@ def test_grounding_cue_is_gradient_stopped_and_padding_free():
   assert np.allclose(I.grounding_cue(junk, junk_pts, mask, (h * p, w * p)), cue.numpy(), rtol=0, atol=1e-6)
 
 
-@pytest.mark.parametrize("approach", [0.0, 0.3])
-def test_target_aim_matches_reference_and_looks_at_the_point(approach):
+@pytest.mark.parametrize("approach,stand,always", [(0.0, "camera_head", False), (0.3, "start", False),
+                                                   (0.0, "start", True), (0.0, "camera_head", True)])
+def test_target_aim_matches_reference_and_looks_at_the_point(approach, stand, always):
   """`target_aim` (JAX and torch, written apart): only the target's camera turns to put a frame's grounded
-  point on its optical axis, only where that frame sees the target: the start frame's, about the camera's own
-  centre; with `target_approach`, the start frame's if it sees the target else the most visible frame's, from
-  a centre `approach` of the way from the start camera to the point. Values and the gradient to the pose
-  encodings agree, and none reaches the points or the visibility."""
+  point on its optical axis, only where that frame sees the target (everywhere with `target_aim_always`): the
+  start frame's, about the camera's own centre; with `target_stand="start"` (or `always`), the start frame's if
+  it sees the target else the most visible frame's, and with "start" from a centre `approach` of the way from
+  the start camera to the point. Values and the gradient to the pose encodings agree, and none reaches the
+  points or the visibility."""
   rng = np.random.default_rng(3)
   b, s = 7, 3
   rot = rng.normal(size=(b, s + 1, 4))
@@ -260,26 +262,27 @@ def test_target_aim_matches_reference_and_looks_at_the_point(approach):
   point = rng.normal(scale=2.0, size=(b, s, 3)).astype(np.float32)
   vis = np.array([[0.9, 0.1, 0.8], [0.2, 0.1, 0.3], [0.7, 0.9, 0.0], [0.51, 0.0, 0.0], [0.3, 0.6, 0.95],
                   [0.99, 0.0, 0.0], [0.1, 0.8, 0.2]], np.float32)
-  got = np.asarray(I.aim_target(jnp.asarray(pose), jnp.asarray(point), jnp.asarray(vis), approach))
+  got = np.asarray(I.aim_target(jnp.asarray(pose), jnp.asarray(point), jnp.asarray(vis), approach, stand, always))
   t_pose = torch.from_numpy(pose).requires_grad_(True)
   t_point, t_vis = torch.from_numpy(point).requires_grad_(True), torch.from_numpy(vis).requires_grad_(True)
-  ref = TI.aim_target(t_pose, t_point, t_vis, approach)
+  ref = TI.aim_target(t_pose, t_point, t_vis, approach, stand, always)
   assert rel_l2(got, ref.detach().numpy()) <= TOL
-  frame = np.where(vis[:, 0] > I.AIM_VISIBILITY, 0, vis.argmax(1)) if approach else np.zeros(b, int)
+  best = stand == "start" or always
+  frame = np.where(vis[:, 0] > I.AIM_VISIBILITY, 0, vis.argmax(1)) if best else np.zeros(b, int)
   chosen = point[np.arange(b), frame]
-  on = vis[np.arange(b), frame] > I.AIM_VISIBILITY
-  assert on.sum() >= 3 and (~on).sum() >= 1 and (not approach or (frame[on] > 0).sum() >= 2)
+  on = np.ones(b, bool) if always else vis[np.arange(b), frame] > I.AIM_VISIBILITY
+  assert on.sum() >= 3 and (always or (~on).sum() >= 1) and (not best or (frame[on] > 0).sum() >= 2)
   assert np.array_equal(got[~on], pose[~on]) and np.array_equal(got[:, :-1], pose[:, :-1])
   from ipjax import geometry
   w2c, _ = geometry.pose_encoding_to_extri_intri(got[:, -1].astype(np.float64), (48, 64))
   old, _ = geometry.pose_encoding_to_extri_intri(pose[:, -1].astype(np.float64), (48, 64))
   in_cam = geometry.transform_points(w2c, chosen[:, None].astype(np.float64))[:, 0]  # [B, 3] camera frame
   assert np.allclose(in_cam[on, :2], 0, atol=1e-4) and np.all(in_cam[on, 2] > 0)
-  centre = approach * chosen if approach else geometry.camera_centers(old)
+  centre = approach * chosen if stand == "start" else geometry.camera_centers(old)
   assert np.allclose(geometry.camera_centers(w2c)[on], centre[on], atol=1e-4)
   weights = rng.normal(size=got.shape).astype(np.float32)
-  g = jax.grad(lambda p_, x_, v_: (I.aim_target(p_, x_, v_, approach) * weights).sum(), argnums=(0, 1, 2))(
-      jnp.asarray(pose), jnp.asarray(point), jnp.asarray(vis))
+  aim = lambda p_, x_, v_: (I.aim_target(p_, x_, v_, approach, stand, always) * weights).sum()
+  g = jax.grad(aim, argnums=(0, 1, 2))(jnp.asarray(pose), jnp.asarray(point), jnp.asarray(vis))
   (ref * torch.from_numpy(weights)).sum().backward()
   assert rel_l2(np.asarray(g[0]), t_pose.grad.numpy()) <= GRAD_TOL
   assert not np.any(np.asarray(g[1])) and not np.any(np.asarray(g[2]))

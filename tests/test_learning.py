@@ -8,7 +8,8 @@ import pytest
 
 from ipjax.learning_toy import ToyConfig, train_and_measure
 
-SWITCHES = dict(observed_read_text=True, target_grounding=True)  # :tiny's but target_aim, which would aim the camera itself
+# :tiny's observed_read_text, and target_grounding rather than target_aim, which would aim the camera itself
+SWITCHES = dict(observed_read_text=True, target_grounding=True)
 
 
 @pytest.mark.slow

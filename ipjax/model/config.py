@@ -120,12 +120,19 @@ class IPerceiveConfig:
   # (visibility > 0.5): the view templates all look at the object, and a small model regresses where
   # to stand far sooner than where to look. Rotation gradients then reach the pose through its centre.
   target_aim: bool = False
-  # With target_aim, the target camera also moves this share of the way from the start camera toward the
-  # grounded point (0: it stands where the camera head puts it), and the point may come from any observed
-  # frame: the start frame's when it sees the target, else the frame that sees it best. A sight line the
-  # start camera has to the target is free space, so a camera on it does not collide; the tiny model's
-  # regressed centre (an average over the templates' directions) often does, and stands behind the start.
+  # With target_aim, where the turned camera stands: "camera_head" (its predicted centre; the point is then the
+  # start frame's) or "start" (the start camera's centre, moved `target_approach` of the way toward the
+  # point; the point is the start frame's when it sees the target, else the frame's that sees it best). A sight
+  # line the start camera has to the target is free space, so a camera on it does not collide; the tiny
+  # model's regressed centre (an average over the templates' directions) often does, and stands behind the
+  # start. "start" with approach 0 and `target_aim_always` is the box-aware "face the target" baseline with the
+  # model's own grounding in place of the box.
+  target_stand: str = "camera_head"
   target_approach: float = 0.0
+  # With target_aim, turn the camera even where no observed frame's visibility passes 0.5: toward the point of
+  # the frame that sees the target best. Where the start frame does not see the target the camera head's own
+  # rotation is no better than a guess, and the grounded point, when a context frame shows the target, is.
+  target_aim_always: bool = False
 
   def __post_init__(self):
     if len(self.fusion_layers) != len(self.vlm_layers):
@@ -140,8 +147,12 @@ class IPerceiveConfig:
       raise ValueError("target_grounding needs the grounding head, the point head and the camera head")
     if self.target_aim and not (self.grounding_head and self.geometry.point_head and self.geometry.camera_head):
       raise ValueError("target_aim needs the grounding head, the point head and the camera head")
-    if not 0.0 <= self.target_approach < 1.0 or (self.target_approach and not self.target_aim):
-      raise ValueError(f"target_approach {self.target_approach} must be in [0, 1) and needs target_aim")
+    if self.target_stand not in ("camera_head", "start"):
+      raise ValueError(f"target_stand must be 'camera_head' or 'start', got {self.target_stand!r}")
+    if (self.target_stand != "camera_head" or self.target_aim_always) and not self.target_aim:
+      raise ValueError("target_stand and target_aim_always need target_aim")
+    if not 0.0 <= self.target_approach < 1.0 or (self.target_approach and self.target_stand != "start"):
+      raise ValueError(f"target_approach {self.target_approach} must be in [0, 1) and needs target_stand='start'")
     if self.vlm_head_dim % 4 or self.semantic_pool < 1:
       raise ValueError("vlm_head_dim must be divisible by 4 and semantic_pool >= 1")
 

@@ -118,24 +118,27 @@ def grounding_cue(grounding: dict, world_points: Array, frame_mask: Array, hw: t
 AIM_VISIBILITY = 0.5  # the visibility above which `target_aim` turns the target camera
 
 
-def aim_target(pose_enc: Array, point: Array, vis: Array, approach: float = 0.0) -> Array:
+def aim_target(pose_enc: Array, point: Array, vis: Array, approach: float = 0.0, stand: str = "camera_head",
+               always: bool = False) -> Array:
   """`pose_enc [B, S+1, 9]` with the target's camera (last) turned to look at a grounded point of
-  `point [B, S, 3]` (start-camera frame) where that frame's `vis [B, S]` exceeds AIM_VISIBILITY
-  (IPerceiveConfig.target_aim, target_approach).
+  `point [B, S, 3]` (start-camera frame) where that frame's `vis [B, S]` exceeds AIM_VISIBILITY, or
+  everywhere with `always` (IPerceiveConfig.target_aim, target_stand, target_approach, target_aim_always).
 
-  approach 0: the start frame's point, the camera's centre kept. approach > 0: the start frame's point when
-  it sees the target, else the point of the frame that sees it best; the centre is put `approach` of the way
-  from the start camera (the origin) to that point."""
+  stand "camera_head": about the camera head's centre, at the start frame's point (the start frame's, unless
+  `always`: then as for "start"). stand "start": the start frame's point when it sees the target, else the
+  point of the frame that sees it best; the centre is put `approach` of the way from the start camera (the
+  origin) to that point."""
   target = pose_enc[:, -1].astype(jnp.float32)
   point, vis = jax.lax.stop_gradient(point), jax.lax.stop_gradient(vis)
   src = jnp.zeros(vis.shape[:1], jnp.int32)
-  if approach:
+  if stand == "start" or always:
     src = jnp.where(vis[:, 0] > AIM_VISIBILITY, 0, jnp.argmax(vis, axis=1)).astype(jnp.int32)
   p = jnp.take_along_axis(point, src[:, None, None], axis=1)[:, 0]  # [B, 3]
   v = jnp.take_along_axis(vis, src[:, None], axis=1)[:, 0]  # [B]
-  aimed = geometry.aim_pose_encoding(target, p, centre=approach * p if approach else None)
-  target = jnp.where(v[:, None] > AIM_VISIBILITY, aimed, target)
-  return pose_enc.at[:, -1].set(target.astype(pose_enc.dtype))
+  aimed = geometry.aim_pose_encoding(target, p, centre=approach * p if stand == "start" else None)
+  if not always:
+    aimed = jnp.where(v[:, None] > AIM_VISIBILITY, aimed, target)
+  return pose_enc.at[:, -1].set(aimed.astype(pose_enc.dtype))
 
 
 class IPerceive(nnx.Module):
@@ -277,6 +280,7 @@ class IPerceive(nnx.Module):
       poses = self.camera_head(camera_in, full_mask)
       if cfg.target_aim:  # grounded points in the start camera's frame: they need no relative pose
         point_3d, vis = grounded_points(out["grounding"], out["world_points"], frame_mask)
-        poses = [aim_target(p, point_3d, vis, cfg.target_approach) for p in poses]
+        poses = [aim_target(p, point_3d, vis, cfg.target_approach, cfg.target_stand, cfg.target_aim_always)
+                 for p in poses]
       out.update(pose_enc_list=poses, pose_enc=poses[-1], target_pose_enc=poses[-1][:, -1])
     return out
