@@ -35,7 +35,7 @@ FULL_HW = (392, 518)  # VGGT's 4:3 input (28 x 37 patches)
 FULL_TEXT_TOKENS = 64  # instruction + chat template tokens whose KV the target frame reads
 PAPER_RUNTIME_S = {1: 0.78, 2: 1.42, 3: 2.13, 4: 2.90, 5: 3.82}  # paper appendix, RTX 4090
 PAPER_VRAM_GB = {1: 16.07, 2: 16.92, 3: 17.84, 4: 18.79, 5: 19.74}
-# Qwen3-VL-4B (specs/qwen3vl.md section 2): per text token 36 layers x (attention 2560 x (4096 + 2 x 1024)
+# Qwen3-VL-4B (its released config.json): per text token 36 layers x (attention 2560 x (4096 + 2 x 1024)
 # + 4096 x 2560, SwiGLU 3 x 2560 x 9728) weights; per ViT patch 24 blocks x (4 x 1024^2 + 2 x 1024 x 4096).
 VLM_TEXT_PARAMS = 36 * (2560 * (4096 + 2 * 1024) + 4096 * 2560 + 3 * 2560 * 9728)
 VLM_VISION_PARAMS = 24 * (4 * 1024 ** 2 + 2 * 1024 * 4096)

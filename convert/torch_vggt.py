@@ -1,7 +1,7 @@
 """PyTorch reference of the VGGT geometric network: aggregator, camera head, DPT depth and point heads.
 
-Our own code, written to VGGT's released numerics (upstream facebookresearch/vggt main, see
-specs/vggt.md) and VGGT's exact state_dict key names and shapes, so that
+Our own code, written to VGGT's released numerics (upstream facebookresearch/vggt
+main) and VGGT's exact state_dict key names and shapes, so that
 
   * the official VGGT-1B state_dict (minus `track_head.*`) loads into `VGGTReference(GeometryConfig())`
     with `load_state_dict(strict=True)`, and a state_dict of this model loads into VGGT;
@@ -635,7 +635,7 @@ def perturb_(model: nn.Module, seed: int, layerscale: float = 0.3,
              extra: Mapping[str, tuple[float, float]] | None = None) -> nn.Module:
   """Redraws every parameter, deterministically from `seed`, away from VGGT's init so that parity tests
   exercise every path (random-init parity is weak: LayerScale 0.01 and zero biases hide most of the
-  network, specs/vggt.md section 8 item 10).
+  network).
 
   LayerScale gammas layerscale +- 0.05; LayerNorm weights 1 +- 0.1 and biases +- 0.1; every bias N(0, 0.1);
   Linear/conv weights N(0, 1/fan_in) (variance preserving); aggregator camera/register tokens N(0, 1); DINO

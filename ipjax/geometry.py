@@ -1,6 +1,6 @@
 """Camera geometry: VGGT's pose encoding, quaternions, camera conventions, rotation distances.
 
-Conventions (specs/vggt.md section 3, DESIGN.md "Contracts"):
+Conventions (VGGT's, kept from disk to the model):
 - Camera axes are OpenCV: x right, y down, z forward.
 - "extrinsics" are world-to-camera `[R | t]`, shape `[..., 3, 4]` (VGGT's convention); a camera
   maps a world point p to `R p + t`. "cam_to_world" (what the data stores) is the inverse, `[..., 4, 4]`.
@@ -317,7 +317,7 @@ def rotation_angle(rot_a: Array, rot_b: Array) -> Array:
   """Geodesic angle (radians) between rotation matrices `[..., 3, 3]`: the angle of R_a^T R_b.
 
   atan2(|vee(R - R^T)|/2, (tr R - 1)/2): accurate at small angles even in float32, where the plain
-  arccos((tr R - 1)/2) collapses to 0 below ~1e-4 rad (specs/data_and_eval.md section 3).
+  arccos((tr R - 1)/2) collapses to 0 below ~1e-4 rad.
   """
   xp = array_namespace(rot_a, rot_b)
   a, b = _as_float(xp, rot_a), _as_float(xp, rot_b)

@@ -5,7 +5,7 @@
   valid frames (observed and target), summed over stages and divided by n; camera = T + R + 0.5 FL.
   With `target_centre` the target frame's T compares camera centres instead, with
   `rotation_sign_invariant` R takes the nearer of q and -q (LossConfig).
-- depth / point: VGGT's regression loss (specs/vggt.md section 7): e = ||gt - pred||_2 over channels
+- depth / point: VGGT's regression loss (its training code): e = ||gt - pred||_2 over channels
   at valid pixels; confidence term gamma*e*c - alpha*log(c) and the plain e, each clamped at 100 and
   quantile-filtered (values below the nearest-rank 98th percentile, when more than 1000 remain), then
   averaged; plus a 4-scale gradient term on the residual.

@@ -5,7 +5,7 @@ All poses are camera-to-world `[4, 4]` in OpenCV axes (x right, y down, z forwar
 scene's world frame.
 
 - Translation error e_t: distance between the camera centres (not between w2c translations, which
-  would mix rotation error into translation; specs/data_and_eval.md section 3).
+  would mix rotation error into translation).
 - Rotation error e_r: the geodesic angle of R_pred^T R_gt in degrees (`ipjax.geometry.rotation_angle`,
   accurate at small angles in float32 too).
 - Voxel-matching F1 with k = 2: V(g) is the set of surface voxels of the scene's occupancy grid seen

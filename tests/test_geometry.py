@@ -147,7 +147,7 @@ def test_rotation_angle_matches_constructed_angle():
   r2 = r1 @ g.axis_angle_to_mat(axis * angle[:, None])
   np.testing.assert_allclose(g.rotation_angle(r1, r2), angle, atol=1e-12)
   np.testing.assert_allclose(g.rotation_angle(r2, r1), angle, atol=1e-12)
-  # The three textbook forms agree (specs/data_and_eval.md section 3).
+  # The textbook forms agree: the quaternion angle and 2 arccos |q1 . q2|.
   q1, q2 = g.mat_to_quat(r1), g.mat_to_quat(r2)
   np.testing.assert_allclose(g.quat_angle(q1, q2), angle, atol=1e-12)
   dot = np.abs(np.sum(q1 * q2, axis=-1))

@@ -41,7 +41,7 @@ def rel_l2(a: torch.Tensor, b: torch.Tensor) -> float:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Full-size layout (specs/vggt.md section 6), on the meta device.
+# Full-size layout (VGGT-1B's released state_dict), on the meta device.
 
 
 def _block_shapes(prefix: str, d: int, hidden: int, qk_head_dim: int | None) -> dict[str, tuple]:

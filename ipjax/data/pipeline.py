@@ -31,7 +31,7 @@ centre-cropped to it. 1296x968, 1024x768, 640x480 -> 518x392; 128x96 -> 518x392;
 actually applied is returned as `crop_box`; intrinsics are scaled and shifted exactly (pixel
 coordinates are corner-origin, `ipjax.data.schema`).
 
-Geometry normalisation (specs/vggt.md section 7): extrinsics E_i (world-to-camera) become
+Geometry normalisation (VGGT's training code): extrinsics E_i (world-to-camera) become
 E_i E_0^-1, so the start camera is the identity; then translations, depth and points are divided
 by `scale` = the mean distance from the start camera of the valid depth points of the start and
 context frames (never the target's), clamped to [1e-6, 1e6]; 1 when the sample has no depth.

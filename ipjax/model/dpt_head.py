@@ -5,7 +5,7 @@ Per level k: tokens of layer `dpt_layers[k]` (patches only) -> LayerNorm -> 1x1 
 conv) -> RefineNet fusion from coarse to fine with align-corners bilinear upsampling -> output_conv1
 -> bilinear to (H, W) -> + UV embedding -> output_conv2 -> activation.
 
-Parity traps handled here (specs/vggt.md section 8): bilinear resizes use align_corners=True (a
+Parity traps of VGGT's DPT head handled here: bilinear resizes use align_corners=True (a
 custom matrix resize; jax.image.resize uses half-pixel centres); the stride-2 conv pads (1, 1)
 explicitly; the residual conv unit's skip is relu(x) because PyTorch's ReLU there is in-place; the
 UV embedding uses float64 frequencies (computed in numpy at trace time, it depends only on shapes).

@@ -3,7 +3,7 @@
 Module and parameter names follow VGGT's PyTorch checkpoint (`norm1`, `attn.qkv`, `attn.q_norm`,
 `ls1.gamma`, `mlp.fc1`, ...), so the converter is a table of renames and layout transforms.
 
-Numerics (specs/vggt.md section 8): exact (erf) GELU, LayerNorm eps set explicitly (1e-6 in DINOv2,
+Numerics (those of VGGT's released code, which parity depends on): exact (erf) GELU, LayerNorm eps set explicitly (1e-6 in DINOv2,
 1e-5 elsewhere), softmax scale 1/sqrt(head_dim). Matmuls run in `dtype` (the compute dtype); norms,
 LayerScale and the residual stream stay float32, as VGGT's under autocast (the fp32 gamma promotes).
 """

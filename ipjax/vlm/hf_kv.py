@@ -1,6 +1,6 @@
 """Keys and values of chosen Qwen3-VL decoder layers, captured from transformers with forward hooks.
 
-For decoder layer l, with h the output of its `input_layernorm` (specs/qwen3vl.md section 3):
+For decoder layer l, with h the output of its `input_layernorm` (transformers' Qwen3VLTextAttention):
   K = k_norm(k_proj(h))  [B, S, kv_heads, head_dim]   (per-head RMSNorm, *before* M-RoPE)
   V = v_proj(h)          [B, S, kv_heads, head_dim]
 without the GQA repeat. These are what the fusion cross-attends to (paper eq. 1-2), and they carry no

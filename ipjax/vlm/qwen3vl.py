@@ -1,6 +1,6 @@
 """Qwen3-VL in Flax NNX, run up to the last decoder layer the fusion reads, returning its keys and values.
 
-The same computation as transformers' `Qwen3VLModel` (5.27; specs/qwen3vl.md sections 3-5), with
+The same computation as transformers' `Qwen3VLModel` (transformers 5.27), with
 module and parameter names following the HF checkpoint (`visual.blocks.attn.qkv`,
 `language_model.layers.self_attn.k_norm`, ...; `convert/qwen3vl.py` is a table of renames):
 

@@ -37,7 +37,7 @@ SPECIAL_TOKENS = (
   "<|vision_pad|>", "<|image_pad|>", "<|video_pad|>",
 )
 
-# Released Qwen3-VL preprocessor_config.json values (specs/qwen3vl.md section 2).
+# Released Qwen3-VL preprocessor_config.json values (Qwen/Qwen3-VL-4B-Instruct).
 QWEN3VL_IMAGE_PROCESSOR = dict(
   size={"shortest_edge": 65536, "longest_edge": 16777216}, patch_size=16, temporal_patch_size=2, merge_size=2,
   image_mean=[0.5, 0.5, 0.5], image_std=[0.5, 0.5, 0.5],
@@ -139,7 +139,7 @@ def tiny_config(tok=None, text_overrides: dict | None = None, vision_overrides: 
 
 
 def qwen3vl_4b_config() -> Qwen3VLConfig:
-  """Qwen3-VL-4B-Instruct's architecture (specs/qwen3vl.md section 2), for random-weight benchmarks."""
+  """Qwen3-VL-4B-Instruct's architecture (its released config.json), for random-weight benchmarks."""
   text = dict(
     vocab_size=151936, hidden_size=2560, intermediate_size=9728, num_hidden_layers=36, num_attention_heads=32,
     num_key_value_heads=8, head_dim=128, hidden_act="silu", rms_norm_eps=1e-6, max_position_embeddings=262144,
