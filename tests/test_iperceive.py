@@ -223,9 +223,8 @@ def test_target_aim_turns_only_the_target_camera_toward_the_start_frames_grounde
   d = FORWARD(aimed, images, mask, kv)
   unseen, _ = (np.asarray(x) for x in grounded_points(d["grounding"], d["world_points"], mask))
   w2c, _ = geometry.pose_encoding_to_extri_intri(np.asarray(d["pose_enc"])[:, -1].astype(np.float64), (H, W))
-  np.testing.assert_allclose(geometry.camera_centers(w2c), geometry.camera_centers(
-      geometry.pose_encoding_to_extri_intri(np.asarray(a["pose_enc"])[:, -1].astype(np.float64), (H, W))[0]),
-      atol=1e-4)
+  plain_w2c, _ = geometry.pose_encoding_to_extri_intri(np.asarray(a["pose_enc"])[:, -1].astype(np.float64), (H, W))
+  np.testing.assert_allclose(geometry.camera_centers(w2c), geometry.camera_centers(plain_w2c), atol=1e-4)
   cam = geometry.transform_points(w2c, unseen[:, 0, None].astype(np.float64))[:, 0]
   assert np.allclose(cam[:, :2], 0, atol=1e-4) and np.all(cam[:, 2] > 0)
   # target_stand "start" with target_approach: the same model's target camera stands 0.3 of the way from the
@@ -238,4 +237,3 @@ def test_target_aim_turns_only_the_target_camera_toward_the_start_frames_grounde
   np.testing.assert_allclose(geometry.camera_centers(w2c), 0.3 * point[:, 0], atol=1e-4)
   cam = geometry.transform_points(w2c, point[:, 0, None].astype(np.float64))[:, 0]
   assert np.allclose(cam[:, :2], 0, atol=1e-4) and np.all(cam[:, 2] > 0)
-

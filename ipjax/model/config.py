@@ -119,6 +119,7 @@ class IPerceiveConfig:
   # head's, weighted by the heatmap) when the grounding heads see the target in some observed frame
   # (visibility > 0.5): the view templates all look at the object, and a small model regresses where
   # to stand far sooner than where to look. Rotation gradients then reach the pose through its centre.
+  # (target_stand and target_aim_always below change where it stands and when it turns.)
   target_aim: bool = False
   # With target_aim, where the turned camera stands: "camera_head" (its predicted centre; the point is then the
   # start frame's) or "start" (the start camera's centre, moved `target_approach` of the way toward the

@@ -124,19 +124,18 @@ def aim_target(pose_enc: Array, point: Array, vis: Array, approach: float = 0.0,
   `point [B, S, 3]` (start-camera frame) where that frame's `vis [B, S]` exceeds AIM_VISIBILITY, or
   everywhere with `always` (IPerceiveConfig.target_aim, target_stand, target_approach, target_aim_always).
 
-  stand "camera_head": about the camera head's centre, at the start frame's point (the start frame's, unless
-  `always`: then as for "start"). stand "start": the start frame's point when it sees the target, else the
-  point of the frame that sees it best; the centre is put `approach` of the way from the start camera (the
-  origin) to that point."""
+  The point: the start frame's; with stand "start" or `always`, the start frame's when it sees the target,
+  else that of the frame that sees it best. The centre: stand "camera_head" keeps the camera head's; stand
+  "start" puts it `approach` of the way from the start camera (the origin) to the point."""
   target = pose_enc[:, -1].astype(jnp.float32)
   point, vis = jax.lax.stop_gradient(point), jax.lax.stop_gradient(vis)
   src = jnp.zeros(vis.shape[:1], jnp.int32)
   if stand == "start" or always:
     src = jnp.where(vis[:, 0] > AIM_VISIBILITY, 0, jnp.argmax(vis, axis=1)).astype(jnp.int32)
   p = jnp.take_along_axis(point, src[:, None, None], axis=1)[:, 0]  # [B, 3]
-  v = jnp.take_along_axis(vis, src[:, None], axis=1)[:, 0]  # [B]
   aimed = geometry.aim_pose_encoding(target, p, centre=approach * p if stand == "start" else None)
   if not always:
+    v = jnp.take_along_axis(vis, src[:, None], axis=1)[:, 0]  # [B]
     aimed = jnp.where(v[:, None] > AIM_VISIBILITY, aimed, target)
   return pose_enc.at[:, -1].set(aimed.astype(pose_enc.dtype))
 
@@ -278,7 +277,7 @@ class IPerceive(nnx.Module):
         cue = grounding_cue(out["grounding"], out["world_points"], frame_mask, hw)
         camera_in = last.at[:, s, 0].add(self.target_grounding_mlp(cue).astype(last.dtype))
       poses = self.camera_head(camera_in, full_mask)
-      if cfg.target_aim:  # grounded points in the start camera's frame: they need no relative pose
+      if cfg.target_aim:  # grounded points in the start camera's frame (a context frame's rest on its predicted pose)
         point_3d, vis = grounded_points(out["grounding"], out["world_points"], frame_mask)
         poses = [aim_target(p, point_3d, vis, cfg.target_approach, cfg.target_stand, cfg.target_aim_always)
                  for p in poses]
