@@ -152,7 +152,7 @@ def loop_sample(sample: Sample, context: list[View]) -> Sample:
 
 def f1_of(case: Case, c2w: np.ndarray, vis_gt: np.ndarray) -> tuple[float, bool]:
   s = case.sample
-  vis = case.grid.visible(c2w, s.intrinsics[-1], s.frame_size)
+  vis = case.grid.visible(c2w, s.intrinsics[-1], s.frame_size, reachable_from=s.cam_to_world[0][:3, 3])
   r = render(case.scene, c2w, s.intrinsics[-1], s.frame_size, shade=False)
   frac = metrics.target_fraction(r.instance, s.target_object_id)
   cv = metrics.constraint_violation(frac, case.grid.in_collision(c2w[:3, 3]))
@@ -164,7 +164,8 @@ def run_case(method: Callable, sample: Sample, scene, grid: metrics.SceneGrid, s
   """One closed-loop episode: F1 / CV per iteration (0 = the start view), wrapper flags, the views seen."""
   wrapper.reset()
   base = Case(sample, scene, grid)
-  vis_gt = grid.visible(sample.cam_to_world[-1], sample.intrinsics[-1], sample.frame_size)
+  vis_gt = grid.visible(sample.cam_to_world[-1], sample.intrinsics[-1], sample.frame_size,
+                        reachable_from=sample.cam_to_world[0][:3, 3])
   f1, cv = f1_of(base, sample.cam_to_world[0], vis_gt)
   out = {"f1": [f1], "cv": [cv], "corrected": [], "explored": [], "scored": [sample.cam_to_world[0].tolist()],
          "views": [sample.images[0]]}
@@ -233,7 +234,8 @@ def run(methods: dict[str, Callable], data_dir: str, split: str, out_dir: str, s
       bar.update(1)
     if oracle is not None:
       c2w, _ = oracle(Case(sample, scene, grid))
-      vis_gt = grid.visible(sample.cam_to_world[-1], sample.intrinsics[-1], sample.frame_size)
+      vis_gt = grid.visible(sample.cam_to_world[-1], sample.intrinsics[-1], sample.frame_size,
+                            reachable_from=sample.cam_to_world[0][:3, 3])
       oracle_f1.append(f1_of(Case(sample, scene, grid), np.asarray(c2w, np.float64), vis_gt)[0])
   bar.close()
   report = summarize(episodes, methods, oracle_f1, steps, data_dir, split, cases)

@@ -43,8 +43,11 @@ from ipjax import metrics
 from ipjax.baselines import BASELINES, Case
 
 PROG = "ipjax.evaluate"
+# f1_feasible: F1 over the cases whose predicted camera is feasible (NaN elsewhere, so the interval and its
+# n count those cases only; metrics module docstring).
 TABLE_METRICS = (("e_t", "e_t (m) ↓", 1.0, 2), ("e_r", "e_r (deg) ↓", 1.0, 2), ("f1", "F1 ↑", 1.0, 4),
-                 ("violation", "CV (%) ↓", 100.0, 1), ("time_s", "Time (s) ↓", 1.0, 3))
+                 ("f1_feasible", "F1 feasible ↑", 1.0, 4), ("violation", "CV (%) ↓", 100.0, 1),
+                 ("time_s", "Time (s) ↓", 1.0, 3))
 
 
 class EvalError(ValueError):
@@ -137,18 +140,21 @@ def score(case: Case, c2w: np.ndarray, vis_gt: np.ndarray, keep_render: bool = F
   s = case.sample
   gt, k, hw = s.cam_to_world[-1], s.intrinsics[-1], s.frame_size
   if not np.all(np.isfinite(c2w)):  # a diverged prediction: a failure on every count, never a crash
-    row = {"e_t": math.nan, "e_r": math.nan, "f1": 0.0, "precision": 0.0, "recall": 0.0,
-           "n_vis_gt": len(vis_gt), "n_vis_pred": 0, "target_fraction": 0.0, "in_collision": True,
-           "violation": True, "non_finite": True}
+    row = {"e_t": math.nan, "e_r": math.nan, "f1": 0.0, "f1_feasible": math.nan, "precision": 0.0,
+           "recall": 0.0, "n_vis_gt": len(vis_gt), "n_vis_pred": 0, "feasible": False, "target_fraction": 0.0,
+           "in_collision": True, "violation": True, "non_finite": True}
     return row, None
-  vis = case.grid.visible(c2w, k, hw)
+  start = s.cam_to_world[0][:3, 3]
+  feasible = case.grid.feasible(c2w[:3, 3], reachable_from=start)
+  vis = case.grid.visible(c2w, k, hw, reachable_from=start)  # empty when infeasible: F1 0
   f1 = metrics.voxel_f1(vis_gt, vis)
   r = render(case.scene, c2w, k, hw, shade=keep_render)
   frac = metrics.target_fraction(r.instance, s.target_object_id) if s.target_object_id is not None else 0.0
   collide = case.grid.in_collision(c2w[:3, 3])
   row = {"e_t": float(metrics.translation_error(c2w, gt)), "e_r": float(metrics.rotation_error_deg(c2w, gt)),
-         "f1": f1["f1"], "precision": f1["precision"], "recall": f1["recall"], "n_vis_gt": f1["n_gt"],
-         "n_vis_pred": f1["n_pred"], "target_fraction": frac, "in_collision": collide,
+         "f1": f1["f1"], "f1_feasible": f1["f1"] if feasible else math.nan, "precision": f1["precision"],
+         "recall": f1["recall"], "n_vis_gt": f1["n_gt"], "n_vis_pred": f1["n_pred"], "feasible": feasible,
+         "target_fraction": frac, "in_collision": collide,
          "violation": metrics.constraint_violation(frac, collide)}
   return row, (r if keep_render else None)
 
@@ -188,7 +194,8 @@ def run(methods: dict[str, Callable], data_dir: str, split: str, out_dir: str, l
     for i in idx:
       sample = source.get(i)
       case = Case(sample, scene, grid)
-      vis_gt = grid.visible(sample.cam_to_world[-1], sample.intrinsics[-1], sample.frame_size)
+      vis_gt = grid.visible(sample.cam_to_world[-1], sample.intrinsics[-1], sample.frame_size,
+                            reachable_from=sample.cam_to_world[0][:3, 3])
       keep = len(gallery) < n_plots
       shots = {}
       for name, method in methods.items():
@@ -246,6 +253,7 @@ def summarize(rows: list[dict], label: str, data_dir: str, split: str, time_incl
   out["precision"] = metrics.bootstrap_ci([r["precision"] for r in rows])
   out["recall"] = metrics.bootstrap_ci([r["recall"] for r in rows])
   out["non_finite"] = int(sum(bool(r.get("non_finite")) for r in rows))
+  out["feasible_pct"] = 100.0 * float(np.mean([bool(r["feasible"]) for r in rows]))
   out["collision_rate_pct"] = 100.0 * float(np.mean([r["in_collision"] for r in rows]))
   out["target_missed_pct"] = 100.0 * float(np.mean([r["target_fraction"] < metrics.TARGET_VISIBLE_FRACTION
                                                    for r in rows]))
@@ -295,22 +303,28 @@ def load_summaries(out_dir: str) -> dict[str, dict]:
   return found
 
 
+NO_VALUE = {"mean": math.nan, "lo": math.nan, "hi": math.nan, "half_width": math.nan, "n": 0}
+
+
 def format_table(summaries: dict[str, dict]) -> str:
   head = "| Method | " + " | ".join(t for _, t, _, _ in TABLE_METRICS) + " | N |"
   lines = [head, "|" + "---|" * (len(TABLE_METRICS) + 2)]
   for name, s in summaries.items():
     cells = []
     for key, _, _, digits in TABLE_METRICS:
-      c = s[key]
-      finite = math.isfinite(c["mean"])
-      cells.append(f"{c['mean']:.{digits}f} ± {c['half_width']:.{digits}f}" if finite else "n/a")
+      c = s.get(key, NO_VALUE)  # a summary written before a metric existed
+      cell = f"{c['mean']:.{digits}f} ± {c['half_width']:.{digits}f}" if math.isfinite(c["mean"]) else "n/a"
+      cells.append(cell + (f" ({c['n']})" if key == "f1_feasible" and key in s else ""))
     lines.append(f"| {s['label']} | " + " | ".join(cells) + f" | {s['n']} |")
   splits = sorted({f"{s['data']} ({s['split']})" for s in summaries.values()})
   notes = [f"Mean ± conservative half-width of the 95% percentile bootstrap interval "
            f"({metrics.BOOTSTRAP_RESAMPLES} resamples) over test cases; data: {', '.join(splits)}.",
            f"F1: voxel matching with k = {metrics.K_MATCH} voxels; CV: target under "
            f"{100 * metrics.TARGET_VISIBLE_FRACTION:.1f}% of the rendered view or the camera within "
-           f"{metrics.COLLISION_RADIUS} m of occupied space."]
+           f"{metrics.COLLISION_RADIUS} m of occupied space.",
+           "A predicted camera outside the free space the start camera stands in (outside the room, below the "
+           "floor, inside furniture) sees nothing: F1 0. F1 feasible: the mean over the other cases (their "
+           "number in brackets)."]
   vlm = [s["label"] for s in summaries.values() if s.get("time_includes_vlm") is False]
   if vlm:
     notes.append(f"Time of {', '.join(vlm)}: the geometric forward only (VLM KV precomputed).")
@@ -335,9 +349,9 @@ def plot_metrics(out_dir: str) -> None:
   names = list(summaries)
   colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
   for ax, (key, title, _, _) in zip(axes, TABLE_METRICS):
-    means = [summaries[n][key]["mean"] for n in names]
-    err = [[max(summaries[n][key]["mean"] - summaries[n][key]["lo"], 0) for n in names],
-           [max(summaries[n][key]["hi"] - summaries[n][key]["mean"], 0) for n in names]]
+    cis = [summaries[n].get(key, NO_VALUE) for n in names]
+    means = [c["mean"] for c in cis]
+    err = [[max(c["mean"] - c["lo"], 0) for c in cis], [max(c["hi"] - c["mean"], 0) for c in cis]]
     ax.bar(range(len(names)), means, yerr=err, capsize=3, color=colours[:len(names)])
     ax.set_xticks(range(len(names)))
     ax.set_xticklabels([summaries[n]["label"] for n in names], rotation=30, ha="right", fontsize=7)

@@ -18,6 +18,14 @@ scene's world frame.
   than that pixel's depth plus `DEPTH_TOL_VOXELS` voxels. Recall is the share of ground-truth voxels
   with a predicted voxel within L-inf distance k (voxels), precision the reverse; an empty prediction
   (or an empty ground truth) gives F1 = 0.
+- Views no robot can take see nothing. A camera is feasible when its centre lies in the grid, in a free
+  voxel, and (given the case's start camera) in the same 6-connected component of free voxels as the
+  start camera's centre. Outside the room or below the floor is outside the grid; inside furniture is an
+  occupied voxel (the grid's interiors are filled); behind a closed partition or inside a hollow scanned
+  object is free space the robot cannot reach from where it stands. For an infeasible camera V(g) is
+  empty, so its F1 is 0: the paper's intent (such a view observes nothing useful), where tracing rays from
+  outside would instead score the room's shell seen from behind. A camera in free space but closer than
+  `COLLISION_RADIUS` to a surface keeps its view (it is counted by the constraint violation instead).
 - Constraint violation: the target is not visible in the rendered predicted view (fewer than
   `TARGET_VISIBLE_FRACTION` of its pixels show the target, the dataset's own "visible" threshold) or
   the camera centre is in collision: a sphere of `COLLISION_RADIUS` metres around it, tested against
@@ -142,19 +150,43 @@ def surface_mask(grid: np.ndarray) -> np.ndarray:
 
 
 class SceneGrid:
-  """One scene's occupancy with what the metrics need from it, built once: surface voxels and the EDT."""
+  """One scene's occupancy with what the metrics need from it, built once: surface voxels, the EDT and the
+  connected components of free space."""
 
   def __init__(self, occ: Occupancy):
+    from scipy.ndimage import label
     self.occ = occ
     self.surface_index = np.argwhere(surface_mask(occ.grid))  # [M, 3]
     self.surface_centres = occ.origin + (self.surface_index + 0.5) * occ.voxel  # [M, 3]
     self.edt = occ.distance_field()
+    self.free_component, _ = label(~occ.grid)  # int32 [X, Y, Z]: 0 occupied, 1.. the free regions (6-connected)
 
-  def visible(self, cam_to_world: np.ndarray, intrinsics: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+  def component(self, centre: np.ndarray) -> int:
+    """The free-space component holding the point [3]; 0 when it is occupied or outside the grid."""
+    idx = self.occ.index(np.asarray(centre, np.float64))
+    if np.any(idx < 0) or np.any(idx >= np.array(self.occ.grid.shape)):
+      return 0
+    return int(self.free_component[idx[0], idx[1], idx[2]])
+
+  def feasible(self, centre: np.ndarray, reachable_from: np.ndarray | None = None) -> bool:
+    """Whether a camera centre [3] is in free space, and in the start camera's component when
+    `reachable_from` [3] is given (and is itself in free space; module docstring)."""
+    c = self.component(centre)
+    if c == 0 or reachable_from is None:
+      return c != 0
+    ref = self.component(reachable_from)
+    return ref == 0 or c == ref
+
+  def visible(self, cam_to_world: np.ndarray, intrinsics: np.ndarray, hw: tuple[int, int],
+              reachable_from: np.ndarray | None = None) -> np.ndarray:
     """Voxel indices [N, 3] (int64) of the surface voxels seen from the camera (module docstring).
 
     intrinsics: the camera's K at image size hw = (H, W); the test runs at the pinned VIS_WIDTH.
+    reachable_from: the case's start camera centre [3]; the camera must share its free space. An
+    infeasible camera sees nothing ([0, 3]).
     """
+    if not self.feasible(np.asarray(cam_to_world, np.float64)[:3, 3], reachable_from):
+      return np.zeros((0, 3), np.int64)
     k, vhw = vis_camera(intrinsics, hw)
     depth = grid_depth(self.occ, cam_to_world, k, vhw)
     w2c = geometry.invert_rigid(np.asarray(cam_to_world, np.float64))

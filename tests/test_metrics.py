@@ -131,6 +131,31 @@ def test_constraint_violation_cases(grids):
   assert grid.in_collision(np.array([3.0, 2.0, 9.0]))  # outside the grid
 
 
+def test_views_no_robot_can_take_see_nothing(grids):
+  _, grid = grids["walled"]
+  start = np.array([1.0, 2.0, 1.5])
+  good, k = camera(start, (2.0, 1.0, 0.3))  # in the room, looking at the crate
+  ref = M.voxel_f1(grid.visible(good, k, HW, reachable_from=start), grid.visible(good, k, HW))
+  assert ref["f1"] == 1.0 and ref["n_gt"] > 100  # a feasible camera keeps its view
+  cases = {"outside the room, looking in": camera((-1.5, 2.0, 1.5), (2.0, 1.0, 0.3)),
+           "5 m below the floor, looking up": camera((2.0, 1.0, -5.0), (2.1, 1.0, 1.0)),
+           "inside the crate": camera((2.0, 1.0, 0.3), (5.0, 2.0, 1.5)),
+           "behind the partition": camera((5.0, 2.0, 1.5), (1.0, 2.0, 1.5))}
+  for name, (c2w, kk) in cases.items():
+    assert not grid.feasible(c2w[:3, 3], reachable_from=start), name
+    assert len(grid.visible(c2w, kk, HW, reachable_from=start)) == 0, name
+    assert M.voxel_f1(grid.visible(good, k, HW), grid.visible(c2w, kk, HW, reachable_from=start))["f1"] == 0.0
+  # From outside, rays would still reach the room's shell: the rule, not the traversal, empties the view.
+  outside, kk = cases["outside the room, looking in"]
+  assert np.isfinite(M.grid_depth(grid.occ, outside, kk, HW)).mean() > 0.5
+  # The far side of the partition is free space; only its link to the start camera is missing.
+  behind = cases["behind the partition"][0][:3, 3]
+  assert grid.feasible(behind) and grid.feasible(behind, reachable_from=np.array([5.5, 1.0, 1.0]))
+  # A camera 8 cm from a wall is in free space: it keeps its view and is counted as a collision instead.
+  near_wall = np.array([1.0, 3.92, 1.5])
+  assert grid.feasible(near_wall, reachable_from=start) and grid.in_collision(near_wall)
+
+
 def test_ground_truth_views_of_generated_data_pass_the_checks():
   from ipjax.data import synthetic
   cfg = synthetic.SynthConfig(width=64, height=48, samples_per_scene=2, max_context=0)
@@ -141,7 +166,9 @@ def test_ground_truth_views_of_generated_data_pass_the_checks():
     gt = s.cam_to_world[-1]
     frac = M.target_fraction(s.instance[-1], s.target_object_id)
     assert not M.constraint_violation(frac, grid.in_collision(gt[:3, 3]))
-    vis = grid.visible(gt, s.intrinsics[-1], s.frame_size)
+    start = s.cam_to_world[0][:3, 3]
+    assert all(grid.feasible(c[:3, 3], reachable_from=start) for c in s.cam_to_world)
+    vis = grid.visible(gt, s.intrinsics[-1], s.frame_size, reachable_from=start)
     assert M.voxel_f1(vis, vis)["f1"] == 1.0
 
 
