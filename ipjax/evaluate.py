@@ -306,6 +306,11 @@ def load_summaries(out_dir: str) -> dict[str, dict]:
 NO_VALUE = {"mean": math.nan, "lo": math.nan, "hi": math.nan, "half_width": math.nan, "n": 0}
 
 
+def format_ci(c: dict, digits: int) -> str:
+  """A table cell: mean ± the larger half-width of the interval (the paper's layout), or n/a."""
+  return f"{c['mean']:.{digits}f} ± {c['half_width']:.{digits}f}" if math.isfinite(c["mean"]) else "n/a"
+
+
 def format_table(summaries: dict[str, dict]) -> str:
   head = "| Method | " + " | ".join(t for _, t, _, _ in TABLE_METRICS) + " | N |"
   lines = [head, "|" + "---|" * (len(TABLE_METRICS) + 2)]
@@ -313,8 +318,7 @@ def format_table(summaries: dict[str, dict]) -> str:
     cells = []
     for key, _, _, digits in TABLE_METRICS:
       c = s.get(key, NO_VALUE)  # a summary written before a metric existed
-      cell = f"{c['mean']:.{digits}f} ± {c['half_width']:.{digits}f}" if math.isfinite(c["mean"]) else "n/a"
-      cells.append(cell + (f" ({c['n']})" if key == "f1_feasible" and key in s else ""))
+      cells.append(format_ci(c, digits) + (f" ({c['n']})" if key == "f1_feasible" and key in s else ""))
     lines.append(f"| {s['label']} | " + " | ".join(cells) + f" | {s['n']} |")
   splits = sorted({f"{s['data']} ({s['split']})" for s in summaries.values()})
   notes = [f"Mean ± conservative half-width of the 95% percentile bootstrap interval "
@@ -322,9 +326,9 @@ def format_table(summaries: dict[str, dict]) -> str:
            f"F1: voxel matching with k = {metrics.K_MATCH} voxels; CV: target under "
            f"{100 * metrics.TARGET_VISIBLE_FRACTION:.1f}% of the rendered view or the camera within "
            f"{metrics.COLLISION_RADIUS} m of occupied space.",
-           "A predicted camera outside the free space the start camera stands in (outside the room, below the "
-           "floor, inside furniture) sees nothing: F1 0. F1 feasible: the mean over the other cases (their "
-           "number in brackets)."]
+           "A predicted camera outside the free space the start camera stands in (outside the room, below "
+           "the floor, inside furniture) sees nothing: F1 0. F1 feasible: the mean over the other cases "
+           "(their number in brackets)."]
   vlm = [s["label"] for s in summaries.values() if s.get("time_includes_vlm") is False]
   if vlm:
     notes.append(f"Time of {', '.join(vlm)}: the geometric forward only (VLM KV precomputed).")

@@ -185,6 +185,10 @@ def test_judge_undoes_the_shuffle_and_reruns_from_the_cache(evaluated, stub, tmp
     assert r["methods"][1:] == [r["order"][lab] for lab in sorted(r["order"]) if r["order"][lab] != "oracle"]
   for f in ("summary.md", "ranks.png"):
     assert os.path.getsize(os.path.join(out, "judge", f)) > 0
+  with open(os.path.join(out, "table.md")) as f:  # the paper's Table 3 layout: metrics and the judge's ranks
+    table = f.read().splitlines()
+  assert table[0].endswith("| Rank-G ↓ |") and "Rank-H" not in table[0]
+  assert next(line for line in table if line.startswith("| GT oracle |")).endswith("| 1.00 ± 0.00 |")
   # A rerun costs nothing: every answer comes from the cache.
   assert cli.main(["judge", "--eval", eval_dir, "--out", out, "--endpoint", stub.url, "--model", "stub-judge",
                    "--quiet"]) == 0
@@ -448,4 +452,6 @@ def test_a_full_ranking_session_in_a_real_browser(page):
   assert summary["agreement"]["alice vs bob"]["mean"] == pytest.approx(-1.0)
   assert all(c["mean"] == pytest.approx(2.5) for c in summary["mean_rank"].values())  # reversed: all tie
   assert os.path.getsize(os.path.join(out, "human", "ranks.png")) > 0
+  with open(os.path.join(out, "table.md")) as f:
+    assert f.readline().rstrip().endswith("| Rank-H ↓ |")
   assert os.path.getsize(os.path.join(out, "screenshot.png")) > 10_000

@@ -1,1 +1,2 @@
-"""Rank-G and Rank-H: listwise rankings of the methods' views (paper section 6, appendix E); `python -m ipjax.rank`."""
+"""Rank-G and Rank-H: listwise rankings of the methods' views (paper section 6,
+appendix E); `python -m ipjax.rank`."""

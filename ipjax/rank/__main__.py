@@ -1,6 +1,6 @@
 """The paper's ranking evaluations over `ipjax.evaluate` outputs (section 6, appendix E).
 
-    python -m ipjax.rank judge --eval eval/tiny --endpoint http://127.0.0.1:8000/v1 --model Qwen3-VL-8B-Instruct
+    python -m ipjax.rank judge --eval eval/tiny --endpoint http://127.0.0.1:8000/v1 --model Qwen3-VL
     python -m ipjax.rank human --eval eval/tiny --port 8080
     python -m ipjax.rank summary --out eval/tiny/rank
 

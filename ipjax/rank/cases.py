@@ -1,4 +1,4 @@
-"""The cases both rankings judge (paper appendix E): evaluated methods, their rendered views, anonymised orders.
+"""The cases both rankings judge (paper appendix E): the methods, their rendered views, anonymised orders.
 
 An evaluation directory (`python -m ipjax.evaluate --out DIR`) holds `<method>/cases.jsonl` with each
 case's predicted camera-to-world pose and `<method>/summary.json` with the data directory and split.
@@ -57,14 +57,14 @@ class RankCase:
 
 
 def find_methods(eval_dirs: list[str], only: list[str] | None = None) -> list[Method]:
-  """The methods evaluated into each directory (folders with cases.jsonl), optionally only those keyed `only`."""
+  """The methods evaluated into each directory (folders with cases.jsonl), or only those keyed `only`."""
   methods = []
   for d in eval_dirs:
     if not os.path.isdir(d):
       raise RankError(f"--eval {d}: no such directory")
     names = sorted(n for n in os.listdir(d) if os.path.isfile(os.path.join(d, n, "cases.jsonl")))
     if not names:
-      raise RankError(f"--eval {d}: no evaluated method (no <method>/cases.jsonl; run python -m ipjax.evaluate)")
+      raise RankError(f"--eval {d}: no evaluated method (no <method>/cases.jsonl: run ipjax.evaluate)")
     prefix = f"{os.path.basename(os.path.normpath(d))}." if len(eval_dirs) > 1 else ""
     for n in names:
       summary = read_json(os.path.join(d, n, "summary.json"))
@@ -142,7 +142,7 @@ def prepare(eval_dirs: list[str], out_dir: str, only: list[str] | None = None, l
   where = {source.sample_id(i): i for i in range(len(source))}
   absent = [sid for sid in ids if sid not in where]
   if absent:
-    raise RankError(f"{data_dir} ({split}) has no sample {absent[0]!r}: the data changed since the evaluation")
+    raise RankError(f"{data_dir} ({split}) has no sample {absent[0]!r}: the data changed since evaluating")
   views = os.path.join(out_dir, VIEWS_DIR)
   grids: dict[str, tuple] = {}
   cases = []
@@ -177,7 +177,8 @@ def prepare(eval_dirs: list[str], out_dir: str, only: list[str] | None = None, l
   return methods, cases
 
 
-def write_cases(out_dir: str, methods: list[Method], cases: list[RankCase], data_dir: str, split: str) -> None:
+def write_cases(out_dir: str, methods: list[Method], cases: list[RankCase], data_dir: str,
+                split: str) -> None:
   os.makedirs(out_dir, exist_ok=True)
   doc = {"data": data_dir, "split": split, "methods": [dataclasses.asdict(m) for m in methods],
          "cases": [dataclasses.asdict(c) for c in cases]}
@@ -216,3 +217,10 @@ def shuffled(keys: list[str], *seed_parts) -> dict[str, str]:
   digest = hashlib.sha256("|".join(str(p) for p in seed_parts).encode()).digest()
   order = np.random.default_rng(int.from_bytes(digest[:8], "little")).permutation(len(keys))
   return {LABELS[i]: keys[j] for i, j in enumerate(order)}
+
+
+def unshuffle(ranking: list[str], order: dict[str, str]) -> dict:
+  """A ranking of labels (best first) undone through its order ({label: method key}): {"ranking" (labels),
+  "methods" (keys, best first), "ranks" ({key: rank}, 1 the best)}."""
+  methods = [order[lab] for lab in ranking]
+  return {"ranking": list(ranking), "methods": methods, "ranks": {k: i + 1 for i, k in enumerate(methods)}}

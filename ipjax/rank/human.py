@@ -86,7 +86,8 @@ class Session:
       c = todo[0]
       view = lambda p: "views/" + p.replace(os.sep, "/")  # noqa: E731
       out["case"] = {"index": c.index, "sample_id": c.sample_id, "instruction": c.instruction,
-                     "start": view(c.start), "context": [view(p) for p in c.context], "target": view(c.target),
+                     "start": view(c.start), "context": [view(p) for p in c.context],
+                     "target": view(c.target),
                      "candidates": [{"label": lab, "url": view(c.candidates[key])}
                                     for lab, key in self.order(rater, c.sample_id).items()]}
     return out
@@ -100,7 +101,7 @@ class Session:
     if not isinstance(ranking, list) or sorted(map(str, ranking)) != sorted(order):
       raise ValueError(f"a ranking must order every candidate {sorted(order)} exactly once, got {ranking}")
     ev = {"event": "rank", "rater": rater, "sample_id": sample_id, "case": case.index, "seed": self.seed,
-          "order": order, **judge.ranked([str(x) for x in ranking], order), "time": time.time()}
+          "order": order, **C.unshuffle([str(x) for x in ranking], order), "time": time.time()}
     self.append(rater, ev)
     return self.state(rater)
 
@@ -196,6 +197,7 @@ def summary(out_dir: str) -> dict | None:
   out["agreement"] = agree
   stats.write_summary(os.path.join(out_dir, HUMAN_DIR), out,
                       f"Rank-H: {len(names)} rater(s), {out['n_cases']} cases")
+  stats.write_table(out_dir, methods)
   return out
 
 
@@ -206,7 +208,8 @@ def serve(session: Session, host: str, port: int) -> None:
   from werkzeug.serving import make_server
   server = make_server(host, port, create_app(session), threaded=True)
   signal.signal(signal.SIGTERM, lambda *_: threading.Thread(target=server.shutdown).start())
-  print(f"ranking {len(session.cases)} cases of {len(session.methods)} methods: open http://{host}:{server.port}/ "
+  print(f"ranking {len(session.cases)} cases of {len(session.methods)} methods: "
+        f"open http://{host}:{server.port}/ "
         f"(Ctrl+C to stop; rankings go to {os.path.join(session.out_dir, HUMAN_DIR)}/)", flush=True)
   try:
     server.serve_forever()

@@ -99,7 +99,8 @@ def request_body(case: C.RankCase, order: dict[str, str], views_dir: str, cfg: J
              {"type": "image_url", "image_url": {"url": data_url(os.path.join(views_dir, case.start))}}]
   for lab, key in order.items():
     content += [{"type": "text", "text": f"Candidate {lab}:"},
-                {"type": "image_url", "image_url": {"url": data_url(os.path.join(views_dir, case.candidates[key]))}}]
+                {"type": "image_url",
+                 "image_url": {"url": data_url(os.path.join(views_dir, case.candidates[key]))}}]
   return {"model": cfg.model, "temperature": cfg.temperature, "max_tokens": cfg.max_tokens,
           "messages": [{"role": "system", "content": SYSTEM_PROMPT}, {"role": "user", "content": content}]}
 
@@ -157,7 +158,8 @@ def post(url: str, body: dict, cfg: JudgeConfig) -> str:
   return content
 
 
-def ask(case: C.RankCase, run: int, keys: list[str], views_dir: str, cache_dir: str, cfg: JudgeConfig) -> dict:
+def ask(case: C.RankCase, run: int, keys: list[str], views_dir: str, cache_dir: str,
+        cfg: JudgeConfig) -> dict:
   """One case in one shuffled run: from the cache, or asked (with retries); the answers.jsonl row."""
   order = C.shuffled(keys, cfg.seed, "judge", run, case.sample_id)
   labels = list(order)
@@ -170,7 +172,7 @@ def ask(case: C.RankCase, run: int, keys: list[str], views_dir: str, cache_dir: 
     try:
       with open(cached) as f:
         content = json.load(f)["content"]
-      return {**row, **ranked(parse_ranking(content, labels), order), "content": content, "attempts": 0,
+      return {**row, **C.unshuffle(parse_ranking(content, labels), order), "content": content, "attempts": 0,
               "cached": True}
     except (OSError, KeyError, json.JSONDecodeError, Unanswered):
       pass  # a damaged cache entry: ask again
@@ -189,14 +191,8 @@ def ask(case: C.RankCase, run: int, keys: list[str], views_dir: str, cache_dir: 
     with open(tmp, "w") as f:
       json.dump({"content": content, "model": cfg.model}, f)
     os.replace(tmp, cached)
-    return {**row, **ranked(ranking, order), "content": content, "attempts": attempt, "cached": False}
+    return {**row, **C.unshuffle(ranking, order), "content": content, "attempts": attempt, "cached": False}
   return {**row, "missing": True, "reasons": reasons, "attempts": len(reasons), "cached": False}
-
-
-def ranked(ranking: list[str], order: dict[str, str]) -> dict:
-  """The labels' ranking undone into methods: {"ranking" (labels), "methods" (keys), "ranks" {key: rank}}."""
-  methods = [order[lab] for lab in ranking]
-  return {"ranking": ranking, "methods": methods, "ranks": {k: i + 1 for i, k in enumerate(methods)}}
 
 
 def run(out_dir: str, methods: list[C.Method], cases: list[C.RankCase], cfg: JudgeConfig,
@@ -219,9 +215,11 @@ def run(out_dir: str, methods: list[C.Method], cases: list[C.RankCase], cfg: Jud
   good = [r for r in rows if not r.get("missing")]
   summary = stats.summarize(good, methods, missing=len(rows) - len(good))
   summary.update({"endpoint": cfg.endpoint, "model": cfg.model, "runs": cfg.runs, "seed": cfg.seed,
-                  "prompt": JUDGE_PROMPT, "asked": sum(not r["cached"] and not r.get("missing") for r in rows),
+                  "prompt": JUDGE_PROMPT,
+                  "asked": sum(not r["cached"] and not r.get("missing") for r in rows),
                   "cached": sum(r["cached"] for r in rows)})
   stats.write_summary(folder, summary, f"Rank-G: {cfg.model} judging {len(cases)} cases x {cfg.runs} runs")
+  stats.write_table(out_dir, methods)
   return summary
 
 

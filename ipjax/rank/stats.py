@@ -14,7 +14,8 @@ does; the dataset-level figures are then means over cases with 95% percentile bo
   their rankings of the same case, averaged over the cases both ranked.
 
 `write_summary` writes `summary.json`, `summary.md` and `ranks.png` (the rank distributions and the
-winning-rate heat map) into a folder.
+winning-rate heat map) into a folder; `write_table` lays the evaluator's metrics and both mean ranks out
+as the paper's Table 3 (OUT/table.md).
 """
 
 from __future__ import annotations
@@ -42,7 +43,8 @@ def summarize(rankings: list[dict], methods: list, missing: int = 0) -> dict:
   keys = [m.key for m in methods]
   cases = per_case(rankings)
   out = {"methods": [{"key": m.key, "label": m.label} for m in methods], "n_cases": len(cases),
-         "n_rankings": len(rankings), "n_missing": missing, "mean_rank": {}, "win_rate": {}, "rank_counts": {}}
+         "n_rankings": len(rankings), "n_missing": missing, "mean_rank": {}, "win_rate": {},
+         "rank_counts": {}}
   for k in keys:
     out["mean_rank"][k] = metrics.bootstrap_ci([c[k] for c in cases.values()])
     counts = np.zeros(len(keys), int)
@@ -89,11 +91,13 @@ def format_summary(summary: dict, title: str) -> str:
             "ties one half; 95% bootstrap interval):", "",
             "| | " + " | ".join(labels[k] for k in keys) + " |", "|" + "---|" * (len(keys) + 1)]
   for a in keys:
-    cells = ["—" if a == b else "{mean:.2f} [{lo:.2f}, {hi:.2f}]".format(**summary["win_rate"][a][b]) for b in keys]
+    cells = ["—" if a == b else "{mean:.2f} [{lo:.2f}, {hi:.2f}]".format(**summary["win_rate"][a][b])
+             for b in keys]
     lines.append(f"| {labels[a]} | " + " | ".join(cells) + " |")
   agree = summary.get("agreement")
   if agree:
-    lines += ["", "Agreement (Kendall's tau-b per case, mean [95% bootstrap interval], cases both ranked):", "",
+    lines += ["", "Agreement (Kendall's tau-b per case, mean [95% bootstrap interval], cases both ranked):",
+              "",
               "| between | tau | cases |", "|---|---|---|"]
     for name, c in agree.items():
       lines.append(f"| {name} | {c['mean']:+.2f} [{c['lo']:+.2f}, {c['hi']:+.2f}] | {c['n']} |")
@@ -116,8 +120,8 @@ def plot_summary(summary: dict, path: str, title: str) -> None:
     ax_r.barh(range(n), shares[:, r], left=left, color=cmap(r / max(n - 1, 1)), label=f"rank {r + 1}")
     left += shares[:, r]
   ax_r.set_yticks(range(n))
-  ax_r.set_yticklabels([f"{lab}\n(mean {summary['mean_rank'][k]['mean']:.2f})" for k, lab in zip(keys, labels)],
-                       fontsize=7)
+  ticks = [f"{lab}\n(mean {summary['mean_rank'][k]['mean']:.2f})" for k, lab in zip(keys, labels)]
+  ax_r.set_yticklabels(ticks, fontsize=7)
   ax_r.invert_yaxis()
   ax_r.set_xlim(0, 1)
   ax_r.set_xlabel("share of rankings")
@@ -154,3 +158,33 @@ def write_summary(folder: str, summary: dict, title: str) -> str:
   if summary["n_cases"]:
     plot_summary(summary, os.path.join(folder, "ranks.png"), title)
   return text
+
+
+def write_table(out_dir: str, methods: list) -> str:
+  """OUT/table.md: each method's evaluator metrics (its summary.json) beside its Rank-G and Rank-H mean
+  ranks (OUT/judge and OUT/human summaries, where they exist); returns the Markdown."""
+  from ipjax import evaluate
+  ranks = {}
+  for name, folder in (("Rank-G ↓", "judge"), ("Rank-H ↓", "human")):
+    path = os.path.join(out_dir, folder, "summary.json")
+    if os.path.isfile(path):
+      with open(path) as f:
+        ranks[name] = json.load(f)
+  cols = [(key, title, mult, digits) for key, title, mult, digits in evaluate.TABLE_METRICS]
+  lines = ["| Method | " + " | ".join(t for _, t, _, _ in cols) + "".join(f" | {n}" for n in ranks) + " |",
+           "|" + "---|" * (len(cols) + len(ranks) + 1)]
+  for m in methods:
+    with open(os.path.join(m.eval_dir, m.name, "summary.json")) as f:
+      summary = json.load(f)
+    cells = [evaluate.format_ci(summary.get(key, evaluate.NO_VALUE), digits) for key, _, _, digits in cols]
+    cells += [evaluate.format_ci(r["mean_rank"].get(m.key, evaluate.NO_VALUE), 2) for r in ranks.values()]
+    lines.append(f"| {m.label} | " + " | ".join(cells) + " |")
+  notes = ["Metrics from `ipjax.evaluate` (mean ± the larger half-width of the 95% bootstrap interval); "
+           "ranks: mean over cases of the per-case mean rank (1 the best)"
+           + "".join(f"; {n[:6]}: {r['n_cases']} cases, {r['n_rankings']} rankings" for n, r in ranks.items())
+           + "."]
+  text = "\n".join(lines) + "\n\n" + "\n".join(notes) + "\n"
+  with open(os.path.join(out_dir, "table.md"), "w") as f:
+    f.write(text)
+  return text
+
