@@ -2,6 +2,7 @@
 
   python -m ipjax.precompute --vlm PATH --data DIR --out KV_DIR [--layers 8,15,23,35] [--split train]
       [--device cpu|cuda|cuda:N] [--dtype fp32|bf16 (default: fp32 on CPU, bf16 on CUDA)]
+      [--kv-dtype bf16|fp8 (storage; default bf16)]
       [--batch-size K] [--shard-size N]
       [--host-index i --host-count n --worker-index j --worker-count m] [--max-vlm-tokens 256]
       [--prompt-order frames_first|instruction_first]
@@ -10,7 +11,8 @@ For every sample of the chosen splits: the observed frames (start, context; neve
 instruction JSON go through the VLM as one prompt (ipjax.vlm.hf_kv); keys after `k_norm` (before
 M-RoPE) and values after `v_proj` of the chosen decoder layers are sliced per frame (each frame's
 h x w token grid, row-major, from the image policy in ipjax.vlm.image_policy) and for the instruction
-tokens, and written as bf16 to KV_DIR (ipjax.data.kv_store), keyed by sample id.
+tokens, and written to KV_DIR (ipjax.data.kv_store), keyed by sample id: as bf16, or with --kv-dtype fp8 as
+float8 e4m3 with one scale per [layer, token, head] vector (about half the bytes; read back as bf16).
 
 Scale-out: the samples are dealt round-robin to host_count x worker_count workers (global worker
 g = host_index * worker_count + worker_index takes samples g, g + n*m, ...), each writing its own
@@ -18,8 +20,8 @@ shards, so any number of hosts can share one KV_DIR. `--device cuda` takes GPU w
 Resume: samples already in a complete shard of KV_DIR are skipped, so rerunning the same command
 finishes the job; a shard becomes complete when it is closed (every --shard-size samples, at the end,
 or on SIGTERM/SIGINT, after which the job exits 143). Every closed shard is read back and compared
-bit for bit with what was computed. Samples with bad inputs are reported by id (and in
-KV_DIR/reports/) and skipped, never written.
+bit for bit with what was computed (fp8: with its quantised round trip). Samples with bad inputs are
+reported by id (and in KV_DIR/reports/) and skipped, never written.
 """
 
 from __future__ import annotations
@@ -137,14 +139,19 @@ def kv_digest(kv) -> str:
   return h.hexdigest()
 
 
-def kv_nbytes(kv) -> int:
-  return sum(int(a.nbytes) for a in (kv.image_k, kv.image_v, kv.text_k, kv.text_v))
+def kv_nbytes(kv, kv_dtype: str = "bf16") -> int:
+  """Bytes of one sample's stored arrays (fp8: codes and scales)."""
+  from ipjax.data.kv_store import stored_nbytes
+  return sum(stored_nbytes(a.shape, kv_dtype) for a in (kv.image_k, kv.image_v, kv.text_k, kv.text_v))
 
 
 def storage_per_sample(num_frames: int, tokens_per_frame: int, text_tokens: int, layers: int = 4,
-                       kv_heads: int = 8, head_dim: int = 128) -> int:
-  """Bytes of one sample's stored K + V (bf16): 2 arrays x 2 B x layers x tokens x kv_heads x head_dim."""
-  return 2 * 2 * layers * (num_frames * tokens_per_frame + text_tokens) * kv_heads * head_dim
+                       kv_heads: int = 8, head_dim: int = 128, kv_dtype: str = "bf16") -> int:
+  """Bytes of one sample's stored K + V: 2 arrays x layers x tokens x kv_heads x (2 B x head_dim for bf16,
+  head_dim x 1 B + a 4 B scale for fp8)."""
+  from ipjax.data.kv_store import stored_nbytes
+  tokens = num_frames * tokens_per_frame + text_tokens
+  return 2 * stored_nbytes((layers, tokens, kv_heads, head_dim), kv_dtype)
 
 
 def load_item(source, split: str, i: int, vlm) -> Item:
@@ -173,10 +180,10 @@ class ShardSink:
   """
 
   def __init__(self, out: str, prefix: str, shard_size: int, image_policy: str, extra: dict,
-               summary: Summary):
+               summary: Summary, kv_dtype: str = "bf16"):
     from ipjax.data import kv_store
     self._kv_store = kv_store
-    self.out, self.prefix, self.shard_size = out, prefix, shard_size
+    self.out, self.prefix, self.shard_size, self.kv_dtype = out, prefix, shard_size, kv_dtype
     self.image_policy, self.extra, self.summary = image_policy, extra, summary
     os.makedirs(out, exist_ok=True)
     parts = [int(m.group(1)) for name in os.listdir(out)
@@ -189,13 +196,14 @@ class ShardSink:
     if self._writer is None:
       name = f"{self.prefix}-p{self._next_part:04d}"
       self._next_part += 1
-      self._writer = self._kv_store.KVWriter(self.out, name, image_policy=self.image_policy, extra=self.extra)
+      self._writer = self._kv_store.KVWriter(self.out, name, image_policy=self.image_policy, extra=self.extra,
+                                             kv_dtype=self.kv_dtype)
     try:
       self._writer.write(sample_id, kv)
     except (ValueError, KeyError) as e:  # e.g. the directory's manifest was made with other layers / policy
       raise FatalError(str(e)) from None
-    self._digests[sample_id] = kv_digest(kv)
-    self.summary.bytes_written += kv_nbytes(kv)
+    self._digests[sample_id] = kv_digest(self._kv_store.stored_kv(kv, self.kv_dtype))
+    self.summary.bytes_written += kv_nbytes(kv, self.kv_dtype)
     if len(self._digests) >= self.shard_size:
       self.close()
 
@@ -331,7 +339,7 @@ def run(args: argparse.Namespace, log=print) -> Summary:
   extra = {"prompt": PROMPT_VERSIONS[args.prompt_order], "compute_dtype": dtype,
            "vlm_config": _config_digest(args.vlm), "vlm_num_layers": vlm.num_layers}
   want = {"layers": list(layers), "kv_heads": vlm.kv_heads, "head_dim": vlm.head_dim,
-          "image_policy": vlm.policy.describe(), **extra}
+          "image_policy": vlm.policy.describe(), **extra, "kv_dtype": args.kv_dtype}
   _check_existing_manifest(args.out, want)
   done = kv_store.KVStore(args.out).has if os.path.isdir(args.out) else (lambda _sid: False)
   summary = Summary()
@@ -349,8 +357,9 @@ def run(args: argparse.Namespace, log=print) -> Summary:
     todo = todo[:args.limit]
 
   sink = ShardSink(args.out, f"kv-{gid:05d}-of-{total:05d}", args.shard_size, vlm.policy.describe(), extra,
-                   summary)
-  log(f"precompute: worker {gid} of {total} on {device} ({dtype}), layers {list(layers)}, image policy "
+                   summary, args.kv_dtype)
+  log(f"precompute: worker {gid} of {total} on {device} ({dtype}, stored as {args.kv_dtype}), layers "
+      f"{list(layers)}, image policy "
       f"{vlm.policy.describe()}: {summary.assigned} samples assigned, {summary.skipped_done} already done, "
       f"{len(todo)} to do")
 
@@ -428,11 +437,9 @@ def _check_existing_manifest(out: str, want: dict) -> None:
   """Refuses to add to a KV directory made with other layers, model, policy or dtype (checked up front, so a
   mismatched run neither skips samples as done nor computes anything)."""
   from ipjax.data import kv_store
-  path = os.path.join(out, kv_store.MANIFEST)
-  if not os.path.exists(path):
+  have = kv_store.read_manifest(out)
+  if have is None:
     return
-  with open(path) as f:
-    have = json.load(f)
   diff = [f"{k} is {have.get(k)!r} there, {v!r} here" for k, v in want.items() if have.get(k) != v]
   if diff:
     raise FatalError(f"--out {out} holds KV made differently ({'; '.join(diff)}); use another --out")
@@ -449,6 +456,7 @@ def _write_report(args, gid, total, layers, vlm, summary: Summary, dtype: str) -
   path = os.path.join(args.out, "reports", f"kv-{gid:05d}-of-{total:05d}-{stamp}.json")
   rep = {"worker": gid, "workers": total, "layers": list(layers), "image_policy": vlm.policy.describe(),
          "vlm": os.path.abspath(args.vlm), "device": str(vlm.device), "dtype": dtype,
+         "kv_dtype": args.kv_dtype,
          "assigned": summary.assigned, "skipped_done": summary.skipped_done, "written": summary.written,
          "bad": summary.bad, "seconds": round(summary.seconds, 3),
          "samples_per_s": round(summary.samples_per_s, 4),
@@ -459,6 +467,7 @@ def _write_report(args, gid, total, layers, vlm, summary: Summary, dtype: str) -
 
 
 def build_parser() -> argparse.ArgumentParser:
+  from ipjax.data.kv_store import KV_DTYPES
   ap = argparse.ArgumentParser(prog="python -m ipjax.precompute", description=__doc__.split("\n")[0],
                                formatter_class=argparse.RawDescriptionHelpFormatter)
   ap.add_argument("--vlm", required=True,
@@ -470,7 +479,10 @@ def build_parser() -> argparse.ArgumentParser:
   ap.add_argument("--split", default=None, help="comma-separated splits (default: every split in the data)")
   ap.add_argument("--device", default="cpu", help="cpu, cuda (GPU worker_index %% #GPUs) or cuda:N")
   ap.add_argument("--dtype", default=None, choices=["bf16", "fp32"],
-                  help="compute dtype (default: fp32 on cpu, bf16 on cuda; storage is always bf16)")
+                  help="compute dtype (default: fp32 on cpu, bf16 on cuda; storage: --kv-dtype)")
+  ap.add_argument("--kv-dtype", default="bf16", choices=list(KV_DTYPES),
+                  help="storage: bf16 (exact), or fp8 (e4m3 with per-token, per-head scales: about half the "
+                       "bytes, read back as bf16)")
   ap.add_argument("--batch-size", type=int, default=1, help="samples per forward (padded on the right)")
   ap.add_argument("--shard-size", type=int, default=256,
                   help="samples per shard (a shard is the resume unit)")
@@ -502,7 +514,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 2
   mb = summary.mb_per_sample
   print(f"precompute: wrote {summary.written} samples in {summary.seconds:.1f} s "
-        f"({summary.samples_per_s:.2f} samples/s), {mb:.3f} MB of KV per sample, "
+        f"({summary.samples_per_s:.2f} samples/s), {mb:.3f} MB of {args.kv_dtype} KV per sample, "
         f"{summary.disk_bytes / 1e6:.1f} MB on disk in {len(summary.shards)} shards; "
         f"{summary.skipped_done} already done, {len(summary.bad)} bad")
   for sid, why in sorted(summary.bad.items()):

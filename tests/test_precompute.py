@@ -330,6 +330,34 @@ def test_stored_kv_round_trips_bit_exactly(tiny_dir, vlm, tmp_path, capsys):
   assert rep["written"] == 3 and rep["bad"] == {} and rep["bytes_per_sample"] > 0
 
 
+def test_fp8_storage_within_the_bound_and_mixed_dtypes_refused(tiny_dir, vlm, tmp_path, capsys):
+  from test_data_records import fp8_error_bound
+  samples = dataset(2)
+  data = write_data(tmp_path / "data", samples)
+  out = tmp_path / "kv"
+  assert run_cli(tiny_dir, data, out, "--kv-dtype", "fp8", "--shard-size", "1") == 0
+  assert "MB of fp8 KV per sample" in capsys.readouterr().out  # the shards passed their read-back check
+  store = kv_store.KVStore(str(out))
+  assert store.kv_dtype == "fp8" and len(store) == 2
+  nbytes = 0
+  for s in samples:
+    got = store.get(s.sample_id)
+    want = hf_kv.extract_kv(vlm, [(s.observed_images(), s.instruction_json())], LAYERS)[0]  # bf16
+    for name in kv_store.ARRAYS:
+      a, b = getattr(got, name), getattr(want, name).astype(np.float32)
+      assert a.dtype == kv_store.BF16 and a.shape == b.shape
+      assert (np.abs(a.astype(np.float32) - b) <= fp8_error_bound(b)).all(), name
+    nbytes += precompute.kv_nbytes(got, "fp8")
+  rep = json.load(open(next((out / "reports").iterdir())))
+  assert rep["kv_dtype"] == "fp8" and rep["bytes_per_sample"] == nbytes / 2
+  # head_dim 32: (32 + 4) / 64 of bf16's bytes.
+  assert nbytes == sum(precompute.kv_nbytes(store.get(s.sample_id)) for s in samples) * 36 / 64
+  # Adding bf16 KV to this directory is refused up front, in one line.
+  assert run_cli(tiny_dir, data, out) == 2
+  err = capsys.readouterr().err.strip().splitlines()
+  assert len(err) == 1 and "kv_dtype is 'fp8' there, 'bf16' here" in err[0], err
+
+
 def test_resume_skips_finished_samples(tiny_dir, tmp_path, capsys):
   data = write_data(tmp_path / "data", dataset(7))
   out = tmp_path / "kv"

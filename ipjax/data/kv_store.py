@@ -2,14 +2,20 @@
 
 Layout of a KV directory:
 
-  KV_DIR/kv_manifest.json               layers, kv_heads, head_dim, image policy (checked on every write)
+  KV_DIR/kv_manifest.json               layers, kv_heads, head_dim, image policy, storage dtype (checked
+                                        on every write)
   KV_DIR/<shard>.array_record           one `blob` record (magic b"IPKV") per sample
   KV_DIR/<shard>.index.json             {sample_id: position}; written last, so a shard without it is
                                         incomplete and ignored
 
-Arrays are bfloat16 (as `ml_dtypes.bfloat16` numpy arrays in memory, their uint16 bit patterns on
-disk), so a write-read round trip is bit-exact. float32 input is rounded to bfloat16 (nearest even)
-on write.
+Arrays are bfloat16 in memory (`ml_dtypes.bfloat16` numpy arrays); float32 input is rounded to bfloat16
+(nearest even). On disk, by the directory's storage dtype (`kv_dtype` in the manifest; a manifest
+without one is bf16):
+
+  bf16  the uint16 bit patterns (record format 1): a write-read round trip is bit-exact.
+  fp8   float8 e4m3 codes plus one float32 scale per [layer, token, head] vector over head_dim (record
+        format 2, `quantise_fp8`): about half the bytes (head_dim + 4 against 2 * head_dim per vector);
+        reading dequantises back to bfloat16 (error bound at `quantise_fp8`).
 
 Shapes of a `SampleKV` (L = len(layers) fused VLM decoder layers, F_obs observed frames):
   image_k, image_v: [L, F_obs, T_img, kv_heads, head_dim], T_img = h * w tokens per frame, row-major
@@ -31,11 +37,16 @@ from ipjax.data import blob
 from ipjax.data.records import WRITER_OPTIONS, ShardReaders, write_json_atomic
 
 MAGIC = b"IPKV"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 1  # the directory layout (manifest, index) and bf16 records: fp8 left both as they were
+FP8_FORMAT_VERSION = 2  # e4m3 codes + scales (a reader from before fails on their sizes, never misreads)
 MANIFEST = "kv_manifest.json"
 INDEX_SUFFIX = ".index.json"
 SHARD_SUFFIX = ".array_record"
 BF16 = np.dtype(ml_dtypes.bfloat16)
+FP8 = np.dtype(ml_dtypes.float8_e4m3fn)
+FP8_MAX = 448.0  # e4m3fn's largest finite value; beyond 464 a cast gives NaN (no infinities)
+KV_DTYPES = ("bf16", "fp8")
+ARRAYS = ("image_k", "image_v", "text_k", "text_v")
 
 
 class KVError(KeyError):
@@ -63,6 +74,45 @@ def to_bf16(x) -> np.ndarray:
   if np.issubdtype(x.dtype, np.floating):
     return x.astype(BF16)
   raise TypeError(f"cannot store dtype {x.dtype} as bfloat16")
+
+
+def _check_kv_dtype(kv_dtype: str) -> str:
+  if kv_dtype not in KV_DTYPES:
+    raise ValueError(f"kv_dtype {kv_dtype!r}: use one of {', '.join(KV_DTYPES)}")
+  return kv_dtype
+
+
+def quantise_fp8(x) -> tuple[np.ndarray, np.ndarray]:
+  """x [..., head_dim] (rounded to bf16 first, as bf16 storage would) -> (e4m3 codes [..., head_dim],
+  float32 scales [...]), scale = max|x| / 448 per vector.
+
+  Keys and values have a few large channels and tokens; one scale per [layer, token, head] vector keeps an
+  outlier from flattening its neighbours, and mapping each vector's largest element to 448 uses e4m3's whole
+  range. Elements keep 3 mantissa bits down to 2^-6 * scale (e4m3 subnormals below that, 2^-9 * scale
+  apart), so |x - q * scale| <= 2^-4 |x| + 2^-10 * scale. An all-zero vector gets scale 1 (codes 0, exact).
+  Values must be finite (e4m3fn has no infinity); raises ValueError otherwise.
+  """
+  x = to_bf16(x).astype(np.float32)
+  if not np.isfinite(x).all():
+    raise ValueError("fp8 KV storage needs finite values (e4m3fn has no infinity)")
+  peak = np.abs(x).max(axis=-1)
+  scale = np.where(peak > 0, peak / np.float32(FP8_MAX), np.float32(1)).astype(np.float32)
+  # Clipped: the quotient can pass 448 a little when the scale rounded down, and a cast of 464+ gives NaN.
+  q = np.clip(x / scale[..., None], -FP8_MAX, FP8_MAX).astype(FP8)
+  return q, scale
+
+
+def dequantise_fp8(q: np.ndarray, scale: np.ndarray) -> np.ndarray:
+  """codes [..., head_dim] (e4m3), scales [...] (float32) -> bfloat16 [..., head_dim]."""
+  return (q.astype(np.float32) * scale.astype(np.float32)[..., None]).astype(BF16)
+
+
+def stored_nbytes(shape: tuple[int, ...], kv_dtype: str = "bf16") -> int:
+  """Bytes on disk of one KV array of `shape` [..., head_dim] (without the record's small header)."""
+  vectors, head_dim = int(np.prod(shape[:-1])), int(shape[-1])
+  if _check_kv_dtype(kv_dtype) == "bf16":
+    return vectors * 2 * head_dim
+  return vectors * (head_dim + 4)  # 1-byte codes + a float32 scale
 
 
 @dataclasses.dataclass
@@ -132,13 +182,28 @@ def _bits(a: np.ndarray) -> bytes:
   return np.ascontiguousarray(a).view(np.uint16).astype("<u2", copy=False).tobytes()
 
 
-def encode_kv(sample_id: str, kv: SampleKV) -> bytes:
+def stored_kv(kv: SampleKV, kv_dtype: str = "bf16") -> SampleKV:
+  """What a KVStore returns for `kv` once written with `kv_dtype` (`kv` itself for bf16)."""
+  if _check_kv_dtype(kv_dtype) == "bf16":
+    return kv
+  return dataclasses.replace(kv, **{n: dequantise_fp8(*quantise_fp8(getattr(kv, n))) for n in ARRAYS})
+
+
+def encode_kv(sample_id: str, kv: SampleKV, kv_dtype: str = "bf16") -> bytes:
   kv.validate(sample_id)
   meta = {"format_version": FORMAT_VERSION, "sample_id": sample_id, "layers": list(kv.layers),
           "image_shape": list(kv.image_k.shape), "text_shape": list(kv.text_k.shape),
           "image_grid": kv.image_grid.tolist()}
-  blobs = {"image_k": _bits(kv.image_k), "image_v": _bits(kv.image_v),
-           "text_k": _bits(kv.text_k), "text_v": _bits(kv.text_v)}
+  if _check_kv_dtype(kv_dtype) == "bf16":  # byte for byte the records written before fp8 existed
+    return blob.pack(MAGIC, meta, {n: _bits(getattr(kv, n)) for n in ARRAYS})
+  meta.update(format_version=FP8_FORMAT_VERSION, kv_dtype=kv_dtype)
+  blobs = {}
+  for n in ARRAYS:
+    try:
+      q, scale = quantise_fp8(getattr(kv, n))
+    except ValueError as e:
+      raise KVError(sample_id, f"{n}: {e}") from None
+    blobs[n], blobs[n + "_scale"] = q.view(np.uint8).tobytes(), scale.astype("<f4").tobytes()
   return blob.pack(MAGIC, meta, blobs)
 
 
@@ -149,12 +214,20 @@ def decode_kv(record: bytes, sample_id: str) -> SampleKV:
     raise KVError(sample_id, f"corrupt KV record: {e}") from None
   if meta.get("sample_id") != sample_id:
     raise KVError(sample_id, f"the index points at the record of {meta.get('sample_id')!r}")
+  form = (meta.get("format_version"), meta.get("kv_dtype", "bf16"))
+  if form not in ((FORMAT_VERSION, "bf16"), (FP8_FORMAT_VERSION, "fp8")):
+    raise KVError(sample_id, f"unknown KV record format {form[0]} ({form[1]}); written by a newer ipjax?")
+
+  def raw(name, shape, dtype):
+    data, dtype = blobs.get(name), np.dtype(dtype)
+    if data is None or len(data) != dtype.itemsize * int(np.prod(shape)):
+      raise KVError(sample_id, f"{name}: {'no' if data is None else len(data)} bytes for shape {shape}")
+    return np.frombuffer(data, dtype).reshape(shape)
 
   def arr(name, shape):
-    data = blobs[name]
-    if len(data) != 2 * int(np.prod(shape)):
-      raise KVError(sample_id, f"{name}: {len(data)} bytes for shape {shape}")
-    return np.frombuffer(data, "<u2").reshape(shape).view(BF16)
+    if form[1] == "bf16":
+      return raw(name, shape, "<u2").view(BF16)
+    return dequantise_fp8(raw(name, shape, np.uint8).view(FP8), raw(name + "_scale", shape[:-1], "<f4"))
 
   ishape, tshape = tuple(meta["image_shape"]), tuple(meta["text_shape"])
   return SampleKV(layers=tuple(meta["layers"]), image_k=arr("image_k", ishape),
@@ -163,12 +236,22 @@ def decode_kv(record: bytes, sample_id: str) -> SampleKV:
                   text_k=arr("text_k", tshape), text_v=arr("text_v", tshape))
 
 
+def read_manifest(kv_dir: str) -> dict | None:
+  """KV_DIR's manifest, None before the first write; one from before fp8 storage existed reads as bf16."""
+  path = os.path.join(kv_dir, MANIFEST)
+  if not os.path.exists(path):
+    return None
+  with open(path) as f:
+    manifest = json.load(f)
+  manifest.setdefault("kv_dtype", "bf16")
+  return manifest
+
+
 def _check_manifest(kv_dir: str, want: dict) -> None:
   """Writes the KV manifest, or checks an existing one agrees (writers of one directory must agree)."""
   path = os.path.join(kv_dir, MANIFEST)
-  if os.path.exists(path):
-    with open(path) as f:
-      have = json.load(f)
+  have = read_manifest(kv_dir)
+  if have is not None:
     diff = {k: (have.get(k), v) for k, v in want.items() if have.get(k) != v}
     if diff:
       raise ValueError(f"{path}: this KV does not match the directory's manifest: "
@@ -180,13 +263,14 @@ def _check_manifest(kv_dir: str, want: dict) -> None:
 class KVWriter:
   """Writes SampleKV records to KV_DIR/<shard_name>.array_record; the index is written on close.
 
-  `image_policy` names how the images were sized for the VLM (e.g. "qwen3vl-fixed-448"); it and the
-  layers / kv_heads / head_dim of the first write go into the directory's manifest, and every later
-  write (from any writer) must agree.
+  `image_policy` names how the images were sized for the VLM (e.g. "qwen3vl-fixed-448"); it, the storage
+  dtype `kv_dtype` ("bf16" or "fp8", module docstring) and the layers / kv_heads / head_dim of the first
+  write go into the directory's manifest, and every later write (from any writer) must agree.
   """
 
   def __init__(self, kv_dir: str, shard_name: str, image_policy: str = "unspecified",
-               extra: dict | None = None):
+               extra: dict | None = None, kv_dtype: str = "bf16"):
+    self.kv_dtype = _check_kv_dtype(kv_dtype)
     os.makedirs(kv_dir, exist_ok=True)
     self.kv_dir, self.shard_name = kv_dir, shard_name
     self.image_policy, self.extra = image_policy, dict(extra or {})
@@ -201,11 +285,13 @@ class KVWriter:
   def write(self, sample_id: str, kv: SampleKV) -> None:
     if sample_id in self._index:
       raise KVError(sample_id, f"written twice to {self.path}")
-    record = encode_kv(sample_id, kv)
+    record = encode_kv(sample_id, kv, self.kv_dtype)
     if not self._checked:
+      # kv_dtype after `extra`: a manifest copied from another directory (oracle KV) must not mislabel ours.
       _check_manifest(self.kv_dir, {"format_version": FORMAT_VERSION, "layers": list(kv.layers),
                                     "kv_heads": kv.kv_heads, "head_dim": kv.head_dim,
-                                    "image_policy": self.image_policy, **self.extra})
+                                    "image_policy": self.image_policy, **self.extra,
+                                    "kv_dtype": self.kv_dtype})
       self._first = (kv.layers, kv.kv_heads, kv.head_dim)
       self._checked = True
     elif (kv.layers, kv.kv_heads, kv.head_dim) != self._first:
@@ -244,11 +330,7 @@ class KVStore:
     if not os.path.isdir(kv_dir):
       raise FileNotFoundError(f"KV directory {kv_dir} does not exist")
     self.kv_dir = kv_dir
-    path = os.path.join(kv_dir, MANIFEST)
-    self.manifest = {}
-    if os.path.exists(path):
-      with open(path) as f:
-        self.manifest = json.load(f)
+    self.manifest = read_manifest(kv_dir) or {}
     self._where: dict[str, tuple[int, int]] = {}
     paths, owner = [], {}
     for name in sorted(os.listdir(kv_dir)):
@@ -269,6 +351,11 @@ class KVStore:
   def layers(self) -> tuple[int, ...]:
     return tuple(self.manifest.get("layers", ()))
 
+  @property
+  def kv_dtype(self) -> str:
+    """The storage dtype ("bf16", "fp8"); `get` returns bfloat16 arrays either way."""
+    return self.manifest.get("kv_dtype", "bf16")
+
   def has(self, sample_id: str) -> bool:
     return sample_id in self._where
 
@@ -281,7 +368,8 @@ class KVStore:
     return sorted(self._where)
 
   def get(self, sample_id: str) -> SampleKV:
-    """The KV of one sample; KVError naming the sample when it is absent or damaged."""
+    """The KV of one sample (bfloat16, dequantised if stored as fp8); KVError naming the sample when it is
+    absent or damaged."""
     if sample_id not in self._where:
       raise KVError(sample_id, f"no KV entry in {self.kv_dir} (run the KV precompute for this split)")
     shard, pos = self._where[sample_id]
