@@ -5,9 +5,10 @@
 
 Methods: the model (`--checkpoint`, with precomputed KV from `--kv` or the VLM on the fly from `--vlm`)
 and any baselines (`--baseline start|nbv|face`, `ipjax.baselines`); `--other-instruction` adds the model
-given another case's instruction, a control for how much it uses the language. Cases are grouped by
-scene, so each scene's occupancy grid, surface voxels and distance transform are built once
-(`metrics.SceneGrid`); per case every method predicts one camera-to-world pose in the world frame (the
+given another case's instruction, a control for how much it uses the language; `--refine` adds the
+model's views refined against its own predicted geometry (`ipjax.refine`, method `model_refined`). Cases
+are grouped by scene, so each scene's occupancy grid, surface voxels and distance transform are built
+once (`metrics.SceneGrid`); per case every method predicts one camera-to-world pose in the world frame (the
 model's normalised output times the loader's `scale`, composed with the start camera), the predicted
 view is rendered with the synthetic renderer at the sample's resolution and intrinsics (the robot's
 camera, for every method), and the metrics are computed (`ipjax.metrics`): e_t (m), e_r (deg),
@@ -82,9 +83,10 @@ class ModelMethod:
                       "the fly)")
     self.includes_vlm = self.kv is None and predictor.needs_kv
 
-  def __call__(self, case: Case, instruction_of=None) -> tuple[np.ndarray, dict]:
+  def __call__(self, case: Case, instruction_of=None, refine=None) -> tuple[np.ndarray, dict]:
     """The model's pose for the case; `instruction_of` (a Sample): with that sample's instruction instead
-    (precomputed KV: its instruction keys and values as stored; --vlm: its text encoded now)."""
+    (precomputed KV: its instruction keys and values as stored; --vlm: its text encoded now); `refine` (an
+    `ipjax.refine.RefineConfig`): moved against the model's own predicted geometry."""
     s = case.sample
     kvs = [self.kv.get(s.sample_id)] if self.kv is not None else None
     if instruction_of is not None:
@@ -92,11 +94,27 @@ class ModelMethod:
       if kvs is not None:
         donor = self.kv.get(instruction_of.sample_id)
         kvs = [dataclasses.replace(kvs[0], text_k=donor.text_k, text_v=donor.text_v)]
-    [p] = self.predictor.predict_samples([s], kvs=kvs, max_frames=self.max_frames)
+    [p] = self.predictor.predict_samples([s], kvs=kvs, max_frames=self.max_frames, refine=refine)
     t = p["timings"]
-    return p["cam_to_world"], {"time_s": t["vlm"] + t["geometric"], "vlm_s": t["vlm"],
-                               "geometric_s": t["geometric"], "compile_s": t["compile"],
-                               "fov_pred_deg": list(p["fov_deg"]), "scale": p["scale"]}
+    info = {"time_s": t["vlm"] + t["geometric"], "vlm_s": t["vlm"], "geometric_s": t["geometric"],
+            "compile_s": t["compile"], "fov_pred_deg": list(p["fov_deg"]), "scale": p["scale"]}
+    if "refine" in p:  # the refinement's own seconds count in the method's time (the paper's runtime rule)
+      info["time_s"] += p["refine"]["seconds"]
+      info["refine"] = p["refine"]
+    return p["cam_to_world"], info
+
+
+class RefinedModel:
+  """The model's prediction moved against its own predicted geometry (`ipjax.refine`), beside the model."""
+
+  name = "model_refined"
+
+  def __init__(self, model: ModelMethod, cfg):
+    self.model, self.cfg = model, cfg
+    self.label, self.includes_vlm = f"{model.label}, refined", model.includes_vlm
+
+  def __call__(self, case: Case) -> tuple[np.ndarray, dict]:
+    return self.model(case, refine=self.cfg)
 
 
 class OtherInstruction:
@@ -424,6 +442,11 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--name", default="I-Perceive (ipjax)", help="the model's label in the table")
   p.add_argument("--other-instruction", action="store_true",
                  help="also evaluate the model given another case's instruction (a language control)")
+  p.add_argument("--refine", action="store_true",
+                 help="also evaluate the model's views refined against its own predicted geometry "
+                      "(model_refined)")
+  p.add_argument("--body-radius", type=float, default=metrics.COLLISION_RADIUS,
+                 help="metres the refinement keeps the camera from predicted surfaces")
   p.add_argument("--limit", type=int, default=None, help="evaluate only the first N cases")
   p.add_argument("--max-frames", type=int, default=None,
                  help="observed frames given to the model, extra context frames subsampled evenly (default: "
@@ -450,10 +473,15 @@ def main(argv=None) -> int:
     methods: dict[str, Callable] = {}
     if a.other_instruction and not a.checkpoint:
       raise EvalError("--other-instruction needs --checkpoint")
+    if a.refine and not a.checkpoint:
+      raise EvalError("--refine needs --checkpoint")
     if a.checkpoint:
       methods["model"] = make_model_method(a)
       if a.other_instruction:
         methods[OtherInstruction.name] = OtherInstruction(methods["model"], a.data, a.split)
+      if a.refine:
+        from ipjax.refine import RefineConfig
+        methods[RefinedModel.name] = RefinedModel(methods["model"], RefineConfig(radius=a.body_radius))
     for b in a.baseline:
       methods[b] = BASELINES[b]()
     summaries = run(methods, a.data, a.split, a.out, a.limit, a.plots, progress=not a.quiet)

@@ -50,7 +50,8 @@ from ipjax.data import pipeline
 from ipjax.data.kv_store import SampleKV
 from ipjax.data.schema import MAX_CONTEXT, Sample, SampleError
 from ipjax.model.config import IPerceiveConfig
-from ipjax.model.iperceive import IPerceive
+from ipjax.refine import RefineConfig
+from ipjax.model.iperceive import AIM_VISIBILITY, IPerceive, grounded_points
 
 MAX_OBSERVED = 1 + MAX_CONTEXT
 SETTINGS_FILE = "inference.json"
@@ -213,6 +214,9 @@ class Prediction:
   intrinsics_source: str = "predicted"  # "given" (the request's) or "predicted" (see `intrinsics`)
   frames_used: int = 1  # observed frames the model saw (start + context)
   warnings: list[str] = dataclasses.field(default_factory=list)  # what makes the output doubtful
+  # With refinement (`ipjax.refine`): status, metres moved, degrees turned, the constraints the unrefined
+  # camera broke and its pose; `cam_to_world` is then the refined one.
+  refinement: dict | None = None
 
   def to_json(self) -> dict:
     """JSON-able dict: the pose as 4x4, quaternion (xyzw, of the camera-to-world rotation), translation
@@ -234,6 +238,8 @@ class Prediction:
            "warnings": list(self.warnings), "timings_s": self.timings}
     if self.world_cam_to_world is not None:
       out["world"] = pose(self.world_cam_to_world)
+    if self.refinement is not None:
+      out["refinement"] = self.refinement
     return json_safe(out)
 
 
@@ -356,14 +362,21 @@ class Predictor:
     patch = self.patch
     from ipjax.train import model_inputs
 
-    def forward(state, batch):
-      out = nnx.merge(graphdef, state)(*model_inputs(batch, patch))
+    def forward(state, batch, with_geometry: bool = False):
+      images, frame_mask, kv = model_inputs(batch, patch)
+      out = nnx.merge(graphdef, state)(images, frame_mask, kv)
       res = {"pose_enc": out["pose_enc"]}
       if "depth" in out:  # only the start frame's depth is used (depth alignment); XLA drops the rest
         res["start_depth"] = out["depth"][:, 0, ..., 0]
+      if with_geometry and "world_points" in out:  # what `ipjax.refine` judges a view against
+        s = frame_mask.shape[1]
+        res["points"], res["points_conf"] = out["world_points"][:, :s], out["world_points_conf"][:, :s]
+        if "grounding" in out:
+          res["grounded_point"], res["grounded_vis"] = grounded_points(out["grounding"], out["world_points"],
+                                                                       frame_mask)
       return res
 
-    self._jit = jax.jit(forward)
+    self._jit = jax.jit(forward, static_argnums=2)
     self._compiled: dict = {}
     self.last_compile_s = 0.0
 
@@ -438,11 +451,13 @@ class Predictor:
                                  "predict them in separate batches")
     return {k: np.stack([e[k] for e in exs]) for k in exs[0]}
 
-  def forward(self, batch: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], float]:
+  def forward(self, batch: dict[str, np.ndarray], with_geometry: bool = False
+              ) -> tuple[dict[str, np.ndarray], float]:
     """(outputs as numpy, seconds of the forward alone). Compiles ahead of time on a new input shape
-    (its seconds in `last_compile_s`), so the timing excludes compilation."""
+    (its seconds in `last_compile_s`), so the timing excludes compilation. with_geometry: also the
+    observed frames' predicted points and the grounded target (`refine_inputs`), a second program."""
     inputs = {k: batch[k] for k in MODEL_KEYS if k in batch}
-    key = tuple((k, v.shape, str(v.dtype)) for k, v in sorted(inputs.items()))
+    key = (with_geometry,) + tuple((k, v.shape, str(v.dtype)) for k, v in sorted(inputs.items()))
     self.last_compile_s = 0.0
     if key not in self._compiled:
       hw = "x".join(map(str, inputs["images"].shape[-2:-4:-1]))
@@ -450,7 +465,7 @@ class Predictor:
                 "input shape; an XLA 'slow_operation_alarm ... Very slow compile?' line meanwhile is only "
                 "its timer) ...")
       t0 = time.perf_counter()
-      self._compiled[key] = self._jit.lower(self._state, inputs).compile()
+      self._compiled[key] = self._jit.lower(self._state, inputs, with_geometry).compile()
       self.last_compile_s = time.perf_counter() - t0
       self._say(f"compiled in {self.last_compile_s:.1f} s")
     t0 = time.perf_counter()
@@ -474,32 +489,73 @@ class Predictor:
   # ------------------------------------------------------------------------------ evaluation API
 
   def predict_samples(self, samples: Sequence[Sample], kvs: Sequence[SampleKV] | str | None = None,
-                      max_frames: int | None = None) -> list[dict]:
+                      max_frames: int | None = None, refine: RefineConfig | None = None) -> list[dict]:
     """Predictions for dataset samples (with poses and depth), metric through the batch's `scale`.
 
     kvs: precomputed KV per sample, "vlm" (computed now), or None (the VLM when the model needs KV).
+    refine: move each predicted camera against the model's own geometry (`ipjax.refine`), judged with
+    the sample's target intrinsics (the robot's camera).
     Returns per sample: `cam_to_world` [4, 4] in the sample's world frame (metres), `relative` [4, 4]
-    in the start frame (metres), `fov_deg` (h, w) of the predicted view, `scale`, and `timings`.
+    in the start frame (metres), `fov_deg` (h, w) of the predicted view, `scale`, and `timings`; with
+    refine also `refine` (status, metres moved, degrees turned, the constraints broken before).
     """
     kv_list, vlm_s = self._kv_for(samples, kvs)
     batch = self.batch(samples, kv_list, max_frames)
-    out, geo_s = self.forward(batch)
+    out, geo_s = self.forward(batch, with_geometry=refine is not None)
     hw = batch["images"].shape[2:4]
     c2w, fov = self._decode(out["pose_enc"][:, -1], hw)
     res = []
     for i, s in enumerate(samples):
       rel = c2w[i].copy()
-      rel[:3, 3] *= float(batch["scale"][i])
+      scale = float(batch["scale"][i])
+      rel[:3, 3] *= scale
+      extra, t0 = {}, time.perf_counter()
+      if refine is not None:
+        r = self.refine_view(out, batch, i, rel, s.intrinsics[-1], s.frame_size, scale, refine)
+        rel = r.cam_to_world
+        extra["refine"] = {"status": r.status, "moved_m": r.moved_m, "turned_deg": r.turned_deg,
+                           "before": r.before, "seconds": time.perf_counter() - t0}
       res.append({"relative": rel, "cam_to_world": np.asarray(s.cam_to_world[0], np.float64) @ rel,
-                  "fov_deg": tuple(np.degrees(fov[i]).tolist()), "scale": float(batch["scale"][i]),
+                  "fov_deg": tuple(np.degrees(fov[i]).tolist()), "scale": scale,
                   "timings": {"vlm": vlm_s / len(samples), "geometric": geo_s / len(samples),
-                              "compile": self.last_compile_s}})
+                              "compile": self.last_compile_s}, **extra})
     return res
+
+  def refine_view(self, out: dict[str, np.ndarray], batch: dict[str, np.ndarray], i: int, target: np.ndarray,
+                  k: np.ndarray, hw: tuple[int, int], scale: float, cfg: RefineConfig):
+    """`ipjax.refine.refine` of one predicted target camera [4, 4] (start frame, metres; intrinsics k at
+    image size hw) against the observed frames' predicted points and cameras, scaled by `scale` (metres
+    per model unit). The target's location: the grounded point of the start frame where it sees the
+    target, else of the frame that sees it best (as `target_aim`); none without grounding heads."""
+    from ipjax import refine
+    if "points" not in out:
+      raise InputError("refine", "the model has no point head, so there is no predicted geometry to refine "
+                                 "against")
+    n = int(batch["frame_mask"][i].sum())
+    model_hw = tuple(out["points"].shape[2:4])
+    cams, fov = self._decode(out["pose_enc"][i, :n], model_hw)
+    cams[:, :3, 3] *= scale
+    with np.errstate(divide="ignore"):
+      ks = np.stack([geometry.intrinsics_matrix(geometry.focal_from_fov(fw, model_hw[1]),
+                                                geometry.focal_from_fov(fh, model_hw[0]),
+                                                model_hw[1] / 2, model_hw[0] / 2) for fw, fh in fov])
+    geo = refine.Geometry(np.asarray(out["points"][i, :n], np.float64) * scale, out["points_conf"][i, :n],
+                          cams, ks)
+    point = None
+    if "grounded_point" in out:
+      vis = out["grounded_vis"][i, :n]
+      src = 0 if vis[0] > AIM_VISIBILITY else int(np.argmax(vis))
+      point = np.asarray(out["grounded_point"][i, src], np.float64) * scale
+    return refine.refine(target, k, hw, geo, point, np.zeros(3), cfg)
 
   # ------------------------------------------------------------------------------ user API
 
-  def predict(self, requests: Sequence[Request], kvs: Sequence[SampleKV] | None = None) -> list[Prediction]:
-    """Predictions for a batch of requests (images of one size after resizing; see `Request`)."""
+  def predict(self, requests: Sequence[Request], kvs: Sequence[SampleKV] | None = None,
+              refine: RefineConfig | None = None) -> list[Prediction]:
+    """Predictions for a batch of requests (images of one size after resizing; see `Request`).
+
+    refine: move each predicted camera against the model's own geometry (`ipjax.refine`); it needs metric
+    output (the request's start depth), and is skipped with a warning without it."""
     t0 = time.perf_counter()
     samples = [request_sample(r, i) for i, r in enumerate(requests)]
     if any(r.start_depth is not None for r in requests) and self.cfg.geometry.depth_head is False:
@@ -509,7 +565,7 @@ class Predictor:
     t0 = time.perf_counter()
     batch = self.batch(samples, kv_list)
     prep_s += time.perf_counter() - t0
-    out, geo_s = self.forward(batch)
+    out, geo_s = self.forward(batch, with_geometry=refine is not None)
     t0 = time.perf_counter()
     hw = tuple(batch["images"].shape[2:4])
     c2w, fov = self._decode(out["pose_enc"], hw)  # [B, S+1, 4, 4], [B, S+1, 2]
@@ -535,6 +591,14 @@ class Predictor:
                                          geometry.focal_from_fov(fov_h, y1 - y0), in_w / 2, in_h / 2)
       warnings = self._warnings(n_obs, (in_h, in_w), (math.degrees(fov_w), math.degrees(fov_h)),
                                 given_k=req.intrinsics is not None)
+      refinement = None
+      if refine is not None and scale is None:
+        warnings.append("--refine needs metric output (a start depth): the prediction is not refined")
+      elif refine is not None:
+        r = self.refine_view(out, batch, i, target, k, (in_h, in_w), scale, refine)
+        refinement = {"status": r.status, "moved_m": r.moved_m, "turned_deg": r.turned_deg,
+                      "before": r.before, "unrefined_cam_to_world": target.tolist()}
+        target = r.cam_to_world
       world = None
       if req.start_pose is not None:
         world = np.asarray(req.start_pose, np.float64) @ target
@@ -546,7 +610,7 @@ class Predictor:
           timings={"vlm": vlm_s / len(requests), "geometric": geo_s / len(requests),
                    "preprocess": prep_s / len(requests), "compile": self.last_compile_s},
           intrinsics_source="given" if req.intrinsics is not None else "predicted", frames_used=n_obs,
-          warnings=warnings))
+          warnings=warnings, refinement=refinement))
     post_s = time.perf_counter() - t0
     for p in preds:
       p.timings["postprocess"] = post_s / len(requests)

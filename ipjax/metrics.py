@@ -159,7 +159,8 @@ class SceneGrid:
     self.surface_index = np.argwhere(surface_mask(occ.grid))  # [M, 3]
     self.surface_centres = occ.origin + (self.surface_index + 0.5) * occ.voxel  # [M, 3]
     self.edt = occ.distance_field()
-    self.free_component, _ = label(~occ.grid)  # int32 [X, Y, Z]: 0 occupied, 1.. the free regions (6-connected)
+    # int32 [X, Y, Z]: 0 where occupied, 1.. the free regions (6-connected)
+    self.free_component, _ = label(~occ.grid)
 
   def component(self, centre: np.ndarray) -> int:
     """The free-space component holding the point [3]; 0 when it is occupied or outside the grid."""

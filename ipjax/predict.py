@@ -3,7 +3,7 @@
     python -m ipjax.predict --checkpoint runs/tiny/model --vlm data/tiny_vlm \\
         --images start.jpg ctx1.jpg --instruction "look at the red chair from its left side" \\
         [--point 412,230] [--start-depth start_depth.png] [--intrinsics fx,fy,cx,cy] \\
-        [--start-pose pose.txt | --start-pose r00,r01,...,r33] [--plot out.png] [--out result.json]
+        [--start-pose pose.txt | --start-pose r00,r01,...,r33] [--refine] [--plot out.png] [--out result.json]
 
 Images of any size (all one size), the start image first, then up to 5 context images. They are
 prepared by the loader's rule with the checkpoint's settings (`ipjax.inference`), the VLM's keys and
@@ -16,6 +16,9 @@ OpenCV axes: 16 numbers row-major, a text file with the matrix, or a JSON file i
 POSE_FORMS; write `--start-pose=-0.5,...` when the first number is negative) is given. With
 `--intrinsics` the target's intrinsics are the given ones (the same camera, moved). `--plot` draws the
 inputs and a top-down view (start-camera x-z plane) of the start, context and predicted cameras.
+`--refine` (with `--start-depth`) moves the predicted camera the least that keeps it `--body-radius`
+metres from the model's own predicted surfaces, in space the observed cameras saw through, with the
+grounded target in sight and in view (`ipjax.refine`); the JSON's `refinement` says what it changed.
 
 Progress (each phase and its seconds) and warnings (inputs outside what the model was trained on, a
 degenerate predicted field of view; also in the JSON's `warnings`) go to stderr; stdout is the JSON.
@@ -166,6 +169,10 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--depth-scale", type=float, default=1000.0, help="PNG depth units per metre (1000: mm)")
   p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy of the images, in pixels")
   p.add_argument("--start-pose", default=None, help="start camera-to-world: 16 numbers row-major, or a file")
+  p.add_argument("--refine", action="store_true",
+                 help="move the predicted camera clear of the predicted surfaces, in observed free space, with "
+                      "the target in sight (ipjax.refine; needs --start-depth)")
+  p.add_argument("--body-radius", type=float, default=0.15, help="metres --refine keeps from surfaces")
   p.add_argument("--plot", default=None, help="PNG of the inputs and a top-down view of the cameras")
   p.add_argument("--out", default=None, help="write the result JSON here")
   p.add_argument("--image-width", type=int, default=None, help="override the checkpoint's image width")
@@ -285,6 +292,8 @@ def main(argv=None) -> int:
   try:
     req = gather_request(a)
     check_checkpoint(a.checkpoint)
+    if a.refine and a.start_depth is None:
+      raise UsageError("--refine needs --start-depth (the refinement keeps distances in metres)")
     if a.threads:
       import torch
       torch.set_num_threads(a.threads)
@@ -302,7 +311,11 @@ def main(argv=None) -> int:
       with Phase(f"loading the VLM from {a.vlm} on {a.vlm_device} ({a.vlm_dtype})"):
         vlm = load_vlm(a.vlm, cfg, settings, a.vlm_device, a.vlm_dtype)
     predictor = Predictor(model, cfg, settings, vlm, log=say)
-    [pred] = predictor.predict([req])
+    refine = None
+    if a.refine:
+      from ipjax.refine import RefineConfig
+      refine = RefineConfig(radius=a.body_radius)
+    [pred] = predictor.predict([req], refine=refine)
   except (UsageError, CheckpointError, InputError) as e:
     print(f"{PROG}: error: {e}", file=sys.stderr)
     return 2

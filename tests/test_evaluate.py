@@ -273,3 +273,23 @@ def test_paired_differences_match_the_cases_by_id_and_bound_the_mean():
   assert d["e_r"]["mean"] == pytest.approx(-2.0) and d["e_r"]["lo"] == pytest.approx(-2.0)  # same cases paired
   assert d["e_t"]["mean"] == 0.0
   assert 0.0 < d["f1"]["lo"] < 0.1 < d["f1"]["hi"]  # a clear difference: the interval excludes 0
+
+
+def test_refine_adds_the_refined_model_beside_the_model(dirs, tmp_path):
+  out = str(tmp_path / "eval")
+  assert evaluate.main(["--checkpoint", dirs["ckpt"], "--kv", dirs["kv"], "--data", dirs["data"], "--split", "test",
+                        "--refine", "--limit", "2", "--plots", "0", "--out", out, "--quiet"]) == 0
+  rows = {}
+  for name in ("model", "model_refined"):
+    with open(os.path.join(out, name, "cases.jsonl")) as f:
+      rows[name] = [json.loads(line) for line in f]
+  assert len(rows["model_refined"]) == 2
+  for m, r in zip(rows["model"], rows["model_refined"]):
+    assert r["refine"]["status"] in ("kept", "moved", "infeasible") and "refine" not in m
+    moved = np.linalg.norm(np.subtract(r["cam_to_world"], m["cam_to_world"])[:3, 3])
+    assert moved == pytest.approx(r["refine"]["moved_m"], abs=1e-6)  # the same prediction, then moved
+    assert r["time_s"] >= r["geometric_s"]
+  with open(os.path.join(out, "table.md")) as f:
+    assert "I-Perceive (ipjax), refined" in f.read()
+  with open(os.path.join(out, "model", "paired.json")) as f:
+    assert "model_refined" in json.load(f)

@@ -305,3 +305,49 @@ def test_cli_writes_json_and_plot_matching_the_api(files, dirs, predictor, capsy
     assert phase in captured.err, phase
   assert all(f"warning: {w}" in captured.err for w in written["warnings"]) and written["warnings"]
   assert os.path.getsize(plot) > 10_000 and cv2.imread(plot) is not None
+
+
+def test_refine_moves_the_prediction_against_the_models_own_geometry(predictor, samples):
+  from ipjax import refine
+  s = two_frame(samples)
+  sample = I.request_sample(request_of(s))
+  kvs, _ = predictor.vlm_kv([sample])
+  batch = predictor.batch([sample], kvs)
+  plain, _ = predictor.forward(batch)
+  out, _ = predictor.forward(batch, with_geometry=True)
+  # The second program returns the observed frames' points and the grounded target, the same poses.
+  np.testing.assert_array_equal(out["pose_enc"], plain["pose_enc"])
+  assert out["points"].shape[:2] == (1, 2) and out["grounded_point"].shape == (1, 2, 3)
+  depth = 2.0 * out["start_depth"][0]
+  [unrefined] = predictor.predict([request_of(s, start_depth=depth)])
+  [pred] = predictor.predict([request_of(s, start_depth=depth)], refine=refine.RefineConfig())
+  r = pred.refinement
+  np.testing.assert_allclose(r["unrefined_cam_to_world"], unrefined.cam_to_world, atol=1e-9)
+  assert r["status"] in ("kept", "moved", "infeasible") and set(r["before"]) >= {"clearance", "free_space"}
+  moved = np.linalg.norm(pred.cam_to_world[:3, 3] - unrefined.cam_to_world[:3, 3])
+  assert moved == pytest.approx(r["moved_m"], abs=1e-9)
+  if r["status"] == "moved":  # the refined centre passes the constraints the unrefined one failed
+    n = int(batch["frame_mask"][0].sum())
+    cams, fov = predictor._decode(out["pose_enc"][0, :n], out["points"].shape[2:4])
+    scale = pred.scale
+    cams[:, :3, 3] *= scale
+    hw = out["points"].shape[2:4]
+    ks = np.stack([I.geometry.intrinsics_matrix(I.geometry.focal_from_fov(fw, hw[1]),
+                                                I.geometry.focal_from_fov(fh, hw[0]), hw[1] / 2, hw[0] / 2)
+                   for fw, fh in fov])
+    scene = refine.Scene(refine.Geometry(out["points"][0, :n] * scale, out["points_conf"][0, :n], cams, ks),
+                         refine.RefineConfig())
+    c = pred.cam_to_world[:3, 3][None]
+    assert scene.clearance(c)[0] >= 0.15 and scene.in_free_space(c)[0]
+  assert pred.to_json()["refinement"]["status"] == r["status"]
+  # Without a start depth nothing is metric, so nothing is refined, and the prediction says so.
+  [norm] = predictor.predict([request_of(s)], refine=refine.RefineConfig())
+  assert norm.refinement is None and any("--refine needs metric output" in w for w in norm.warnings)
+
+
+def test_cli_refine_needs_a_start_depth(files, dirs, capsys, monkeypatch):
+  monkeypatch.chdir(files["dir"])
+  assert predict.main(["--checkpoint", dirs["ckpt"], "--vlm", dirs["vlm"], "--images", "im0.png",
+                       "--instruction", "look", "--refine"]) == 2
+  err = capsys.readouterr().err.strip().splitlines()
+  assert err == ["ipjax.predict: error: --refine needs --start-depth (the refinement keeps distances in metres)"]
