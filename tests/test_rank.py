@@ -75,6 +75,21 @@ def test_prepare_renders_every_view_once_and_blacks_out_infeasible_cameras(evalu
   again = C.prepare([eval_dir], out, progress=False)[1]
   assert again == cases and os.path.getmtime(os.path.join(views, cases[0].candidates["face"])) == stamp
   assert C.load_cases(out)[1] == cases
+  # A method evaluated again with other poses gets new views, not the old files.
+  path = os.path.join(eval_dir, "face", "cases.jsonl")
+  with open(path) as f:
+    rows = [json.loads(line) for line in f]
+  moved = [{**r, "cam_to_world": rows[0]["gt_cam_to_world"]} for r in rows]
+  try:
+    with open(path, "w") as f:
+      f.writelines(json.dumps(r) + "\n" for r in moved)
+    changed = C.prepare([eval_dir], out, progress=False)[1]
+    assert all(c.candidates["face"] != o.candidates["face"] for c, o in zip(changed, cases))
+    assert all(c.candidates["start"] == o.candidates["start"] for c, o in zip(changed, cases))
+  finally:
+    with open(path, "w") as f:
+      f.writelines(json.dumps(r) + "\n" for r in rows)
+    C.prepare([eval_dir], out, progress=False)
 
 
 # ------------------------------------------------------------------------------------------- the judge

@@ -6,7 +6,7 @@ case's predicted camera-to-world pose and `<method>/summary.json` with the data 
 renders each method's predicted view once with the evaluator's renderer at the sample's resolution and
 intrinsics (the robot's camera), beside the sample's own start, context and recorded target frames:
 
-  OUT/views/<sample_id>/start.png, context_<i>.png, target.png, <method key>.png
+  OUT/views/<sample_id>/start.png, context_<i>.png, target.png, <method key>-<pose hash>.png
   OUT/cases.json        the methods (key, label, source) and per case its instruction and view paths
 
 A predicted camera no robot can take (`ipjax.metrics`: outside the free space the start camera stands
@@ -156,7 +156,10 @@ def prepare(eval_dirs: list[str], out_dir: str, only: list[str] | None = None, l
       write_png(os.path.join(folder, f"{name}.png"), rgb, overwrite=False)
     candidates = {}
     for m in methods:
-      path = os.path.join(folder, f"{safe_name(m.key)}.png")
+      c2w = np.asarray(rows[m.key][sid]["cam_to_world"], np.float64)
+      # Named by the pose too: a re-evaluated method gets a new view, never a stale one.
+      pose_hash = hashlib.sha256(np.ascontiguousarray(c2w).tobytes()).hexdigest()[:12]
+      path = os.path.join(folder, f"{safe_name(m.key)}-{pose_hash}.png")
       candidates[m.key] = os.path.relpath(path, views)
       if os.path.isfile(path):
         continue
@@ -164,7 +167,6 @@ def prepare(eval_dirs: list[str], out_dir: str, only: list[str] | None = None, l
         scene, occ = load_scene(data_dir, sample.scene_id)
         grids = {sample.scene_id: (scene, metrics.SceneGrid(occ))}  # cases come grouped by scene
       scene, grid = grids[sample.scene_id]
-      c2w = np.asarray(rows[m.key][sid]["cam_to_world"], np.float64)
       rgb = np.zeros(sample.frame_size + (3,), np.uint8)
       if np.all(np.isfinite(c2w)) and grid.feasible(c2w[:3, 3], reachable_from=sample.cam_to_world[0][:3, 3]):
         rgb = render(scene, c2w, sample.intrinsics[-1], sample.frame_size).rgb
