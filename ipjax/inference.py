@@ -526,7 +526,9 @@ class Predictor:
     """`ipjax.refine.refine` of one predicted target camera [4, 4] (start frame, metres; intrinsics k at
     image size hw) against the observed frames' predicted points and cameras, scaled by `scale` (metres
     per model unit). The target's location: the grounded point of the start frame where it sees the
-    target, else of the frame that sees it best (as `target_aim`); none without grounding heads."""
+    target, else of the frame that sees it best (as `target_aim`); none (no sight-line or view
+    constraint) without grounding heads, or when no frame's visibility passes AIM_VISIBILITY: a target
+    the model did not see has no location to keep in view."""
     from ipjax import refine
     if "points" not in out:
       raise InputError("refine", "the model has no point head, so there is no predicted geometry to refine "
@@ -545,7 +547,8 @@ class Predictor:
     if "grounded_point" in out:
       vis = out["grounded_vis"][i, :n]
       src = 0 if vis[0] > AIM_VISIBILITY else int(np.argmax(vis))
-      point = np.asarray(out["grounded_point"][i, src], np.float64) * scale
+      if vis[src] > AIM_VISIBILITY:
+        point = np.asarray(out["grounded_point"][i, src], np.float64) * scale
     return refine.refine(target, k, hw, geo, point, np.zeros(3), cfg)
 
   # ------------------------------------------------------------------------------ user API

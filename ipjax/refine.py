@@ -7,11 +7,14 @@ start camera's) and in metres:
 
 1. clearance: no predicted surface point within `radius` of the camera centre (the body's sphere; 0.15 m,
    the evaluator's collision radius);
-2. observed free space: the centre is space an observed camera saw through: in at least one observed
-   frame it projects into the image nearer than that pixel's predicted depth, by `radius`. A camera behind
-   a wall, below the floor or outside the room is in no frame's free space;
+2. observed free space: the centre is space an observed camera saw through (in at least one observed
+   frame it projects into the image nearer than that pixel's predicted depth, by `radius`) or stood in
+   (within `radius` of an observed camera's centre). A camera behind a wall, below the floor or outside
+   the room is in neither;
 3. line of sight: the segment from the centre to the target's predicted location (the grounded point)
-   passes no surface point nearer than `los_radius`, except within `radius` of the target itself.
+   passes no surface point nearer than `los_radius`, except within `target_extent` of that point (the
+   target's own surface: the grounded point is a heatmap-weighted mean of patch points, so it may sit
+   inside the object or just behind its silhouette).
 
 Candidates are the centre moved by d along `directions` unit vectors for d = 0, step, ..., max_move, and
 points on the segment to the start camera (which stood in observed free space); the feasible one nearest
@@ -35,6 +38,7 @@ from ipjax import geometry
 class RefineConfig:
   radius: float = 0.15  # metres: the camera body's sphere (as `ipjax.metrics.COLLISION_RADIUS`)
   los_radius: float = 0.05  # metres: how near to the sight line a surface point blocks it
+  target_extent: float = 0.3  # metres around the grounded point that are the target itself, not a block
   step: float = 0.05  # metres between candidate shells
   max_move: float = 1.5  # metres: the farthest candidate
   directions: int = 96  # unit directions per shell (a Fibonacci sphere)
@@ -119,6 +123,7 @@ class Scene:
     self.tree = cKDTree(pts[keep]) if keep.any() else None
     self.w2c = geometry.invert_rigid(np.asarray(geo.cam_to_world, np.float64))  # [S, 4, 4]
     self.k = np.asarray(geo.intrinsics, np.float64)
+    self.centres = np.asarray(geo.cam_to_world, np.float64)[:, :3, 3]  # [S, 3]
     cam = np.einsum("sij,shwj->shwi", self.w2c[:, :3, :3], pts) + self.w2c[:, None, None, :3, 3]
     self.depth = np.where(keep, cam[..., 2], np.inf)  # [S, h, w]: the surface each frame saw (inf: unknown)
     self.hw = (h, w)
@@ -130,7 +135,8 @@ class Scene:
     return self.tree.query(centres, k=1)[0]
 
   def in_free_space(self, centres: np.ndarray) -> np.ndarray:
-    """Whether each centre [N, 3] is in some observed frame's seen-through space, `radius` before its surface."""
+    """Whether each centre [N, 3] is in observed free space: seen through, `radius` before a frame's surface,
+    or stood in, within `radius` of an observed camera."""
     h, w = self.hw
     pc = np.einsum("sij,nj->sni", self.w2c[:, :3, :3], centres) + self.w2c[:, None, :3, 3]  # [S, N, 3]
     z = pc[..., 2]
@@ -141,7 +147,9 @@ class Scene:
     ui = np.clip(np.nan_to_num(u), 0, w - 1).astype(np.int64)
     vi = np.clip(np.nan_to_num(v), 0, h - 1).astype(np.int64)
     surface = self.depth[np.arange(len(self.k))[:, None], vi, ui]  # [S, N]
-    return np.any(inside & (z < surface - self.cfg.radius), axis=0)
+    seen_through = np.any(inside & (z < surface - self.cfg.radius), axis=0)
+    stood_in = np.linalg.norm(centres[:, None] - self.centres[None], axis=-1).min(1) <= self.cfg.radius
+    return seen_through | stood_in
 
   def line_of_sight(self, centres: np.ndarray, target: np.ndarray) -> np.ndarray:
     """Whether the segment from each centre [N, 3] to the target [3] is clear of surface points."""
@@ -152,7 +160,7 @@ class Scene:
     n = max(2, int(math.ceil(length.max() / (cfg.los_radius / 2))))
     t = np.linspace(0.0, 1.0, n)
     samples = centres[:, None] + t[None, :, None] * (target - centres)[:, None]  # [N, n, 3]
-    near_target = (1 - t)[None, :] * length[:, None] < cfg.radius  # the target's own surface is no block
+    near_target = (1 - t)[None, :] * length[:, None] < cfg.target_extent  # the target's own surface
     d = self.tree.query(samples.reshape(-1, 3), k=1, distance_upper_bound=cfg.los_radius)[0]
     d = d.reshape(len(centres), n)
     return np.all((d >= cfg.los_radius) | near_target, axis=1)

@@ -73,6 +73,17 @@ def test_a_pillar_hiding_the_target_is_walked_around():
   assert px is not None and 0.1 * HW[1] <= px[0] <= 0.9 * HW[1]
 
 
+def test_where_an_observed_camera_stood_is_free_space():
+  from ipjax.refine import Scene
+  geo, start = observed(np.full(HW, 3.0))
+  scene = Scene(geo, RefineConfig())
+  free = scene.in_free_space(np.array([[0.0, 0.0, 0.0], [0.1, 0.0, -0.05], [0.0, 0.0, -0.3], [0.0, 0.0, 1.0]]))
+  assert free.tolist() == [True, True, False, True]  # the start camera's sphere; behind it; seen through
+  pred = camera((0, 0, 0), (0.2, 0.0, 3.0))  # turning in place at the start is feasible
+  r = refine(pred, K, HW, geo, np.array([0.2, 0.0, 3.0]), start[:3, 3])
+  assert r.status == "kept"
+
+
 def test_a_feasible_view_is_kept_as_it_is():
   geo, start = observed(np.full(HW, 3.0))
   target = np.array([0.2, 0.0, 3.0])
