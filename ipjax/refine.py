@@ -16,6 +16,10 @@ start camera's) and in metres:
    target's own surface: the grounded point is a heatmap-weighted mean of patch points, so it may sit
    inside the object or just behind its silhouette).
 
+A prediction that keeps clearance and stands in observed free space is physically feasible and kept as
+it is (a blocked sight line alone moves it only with `move_blocked`: judged from predicted geometry, a
+sight line is the least reliable of the three, and on the main command's model moving such views cost
+F1); one that breaks either is moved, and the place it moves to must satisfy all three.
 Candidates are the centre moved by d along `directions` unit vectors for d = 0, step, ..., max_move, and
 points on the segment to the start camera (which stood in observed free space); the feasible one nearest
 to the prediction wins. The rotation is kept while the target stays inside the image (with `margin`);
@@ -44,6 +48,7 @@ class RefineConfig:
   directions: int = 96  # unit directions per shell (a Fibonacci sphere)
   margin: float = 0.1  # share of the image size kept between the target and the image border
   min_confidence_share: float = 0.3  # drop this share of each frame's least confident points
+  move_blocked: bool = False  # also move a physically feasible view whose sight line to the target is blocked
 
 
 @dataclasses.dataclass(frozen=True)
@@ -197,7 +202,8 @@ def refine(c2w: np.ndarray, k: np.ndarray, hw: tuple[int, int], geo: Geometry, t
   scene = Scene(geo, cfg)
   target = None if target is None or not np.all(np.isfinite(target)) else np.asarray(target, np.float64)
   before = {name: not bool(ok[0]) for name, ok in scene.feasible(centre[None], target).items()}
-  if not any(before.values()) and (target is None or in_view(target_pixel(c2w, k, target), hw, cfg.margin)):
+  physical = before["clearance"] or before["free_space"]
+  if not physical and not (cfg.move_blocked and before.get("line_of_sight")):
     return Refined(c2w, "kept", 0.0, 0.0, before)
   shells = np.arange(0.0, cfg.max_move + 1e-9, cfg.step)
   dirs = fibonacci_sphere(cfg.directions)

@@ -62,7 +62,9 @@ def test_a_pillar_hiding_the_target_is_walked_around():
   geo, start = observed(depth)
   target = np.array([0.0, 0.0, 3.0])  # on the far wall, straight behind the pillar
   pred = camera((0, 0, 0.5), target)
-  r = refine(pred, K, HW, geo, target, start[:3, 3])
+  kept = refine(pred, K, HW, geo, target, start[:3, 3])  # physically feasible: kept unless asked
+  assert kept.status == "kept" and kept.before["line_of_sight"] and np.array_equal(kept.cam_to_world, pred)
+  r = refine(pred, K, HW, geo, target, start[:3, 3], RefineConfig(move_blocked=True))
   assert r.before["line_of_sight"] and not r.before["clearance"] and r.status == "moved"
   c = r.cam_to_world[:3, 3]
   assert abs(c[0]) > 0.05 and r.moved_m < 1.0  # stepped sideways
