@@ -66,7 +66,9 @@ def base_config() -> ml_collections.ConfigDict:
   c.schedule = ml_collections.ConfigDict(dict(epochs=5.0, steps=0))  # steps > 0 overrides epochs
   c.loss = ml_collections.ConfigDict(dict(camera=1.0, depth=1.0, point=1.0, heatmap=1.0, visibility=0.5,
                                           coord=1.0, mask=1.0, target_centre=False,
-                                          rotation_sign_invariant=False))
+                                          rotation_sign_invariant=False,
+                                          # used only by K > 1 target hypotheses (ipjax/losses.py LossConfig)
+                                          hypothesis_score=0.1, hypothesis_relax=0.05))
   c.mesh = ml_collections.ConfigDict(dict(data=-1, fsdp=1, tensor=1))
   c.ckpt = ml_collections.ConfigDict(dict(every=1000, keep=3, async_save=True))
   c.log = ml_collections.ConfigDict(dict(every=10, eval_every=5000, progress=True, mfu=True))

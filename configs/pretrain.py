@@ -40,6 +40,10 @@ def get_config(arg: str | None = None):
   c.model.dtype = "float32"
   c.model.remat = "none"
   switches = dict(observed_read_text=True, target_aim=True, target_stand="start", target_aim_always=True)
+  # K target-pose hypotheses (IPerceiveConfig.target_hypotheses), 1 as in the paper; listed so that the
+  # command line can set it: --config.model.iperceive.target_hypotheses=2 (which needs
+  # --config.model.iperceive.target_stand=camera_head, README "Several hypotheses").
+  switches["target_hypotheses"] = 1
   from configs.vlm_standin import get_config as vlm_standin_config
   c.vlm_standin = vlm_standin_config(variant)
   vlm_layers = tuple(c.vlm_standin.kv_layers)  # the stand-in's KV layers, fused whichever VLM gives the KV

@@ -10,6 +10,7 @@ VGGT's modules with VGGT's key names, and the new parts carry the Flax model's n
   fusion.{j}.{proj.*, gamma}                                          (linear fusion ablation)
   grounding_head.{norm, heatmap, vis_norm, visibility}.*, mask_head.{norm, proj}.*
   target_grounding_mlp.{fc1, fc2}.*                                   (cfg.target_grounding)
+  hypothesis_token [K, 2C], hypothesis_score.*                        (cfg.target_hypotheses K > 1)
 
 so an ipjax checkpoint exported by `python -m convert.to_torch` loads here with strict=True and runs.
 
@@ -33,7 +34,11 @@ read the instruction after their image KV, through the same fusion layer; `targe
 frame's camera token gets an MLP of the grounding cue (`grounding_cue`) before the camera head;
 `target_aim`, the target camera is turned to look at a frame's grounded point (`aim_target`), standing at its
 own centre or (`target_stand`) the start camera's, moved `target_approach` toward the point; with
-`target_aim_always` wherever the frames' visibility is.
+`target_aim_always` wherever the frames' visibility is; `target_hypotheses` K > 1, the camera head runs over
+the observed frames and K copies of the target's camera token (each plus its row of `hypothesis_token`), and
+`hypothesis_score` (linear, on the camera head's token_norm of the target's camera token) scores them: the
+outputs then add target_hypotheses [B, K, 9], target_hypotheses_list and target_scores [B, K], and the
+target slot of pose_enc is the highest-scoring hypothesis.
 
 Everything runs in float32, written from the architecture as the Flax docstrings state it (not by
 translating the Flax code line by line), so that the parity tests compare two implementations.
@@ -60,6 +65,7 @@ QUERY_NORM_EPS = 1e-6  # per-head RMSNorm of the queries (as the VLM's own q_nor
 GROUNDING_CUE_DIM = 7  # target 3D point (3), its visibility (1), start-frame 2D point (2), its visibility (1)
 POINT_CLIP = 10.0  # |coordinate| bound of the per-patch predicted points the cue averages (scene-scale units)
 TOKEN_INIT_STD = 0.02  # the new learned tokens (training from scratch only; loaded weights replace it)
+HYPOTHESIS_TOKEN_STD = 0.05  # the hypothesis tokens' init (from scratch only): the K copies start nearly alike
 CONFIG_METADATA_KEY = "ipjax_config"  # safetensors __metadata__ entry holding the model config (JSON)
 
 
@@ -349,6 +355,13 @@ def aim_target(pose_enc: torch.Tensor, points: torch.Tensor, vis: torch.Tensor, 
   return out
 
 
+def aim_hypotheses(hypotheses: torch.Tensor, points: torch.Tensor, vis: torch.Tensor, approach: float = 0.0,
+                   stand: str = "camera_head", always: bool = False) -> torch.Tensor:
+  """hypotheses [B, K, 9], each turned by `aim_target` as if it were the target frame."""
+  return torch.cat([aim_target(hypotheses[:, k:k + 1], points, vis, approach, stand, always)
+                    for k in range(hypotheses.shape[1])], dim=1)
+
+
 # ----------------------------------------------------------------------------------------------------------
 # The model.
 
@@ -375,6 +388,9 @@ class IPerceiveReference(VGGTReference):
     self.grounding_head = GroundingHead(2 * C, g.patch_size) if cfg.grounding_head else None
     self.mask_head = MaskHead(2 * C, g.patch_size) if cfg.mask_head else None
     self.target_grounding_mlp = Mlp(GROUNDING_CUE_DIM, 2 * C, 2 * C) if cfg.target_grounding else None
+    K = cfg.target_hypotheses
+    self.hypothesis_token = nn.Parameter(torch.zeros(K, 2 * C)) if K > 1 else None
+    self.hypothesis_score = nn.Linear(2 * C, K) if K > 1 else None
     with torch.no_grad():
       if self.target_grounding_mlp is not None:  # zero output at init: the camera head starts as VGGT's
         nn.init.zeros_(self.target_grounding_mlp.fc2.weight)
@@ -382,6 +398,8 @@ class IPerceiveReference(VGGTReference):
       for t in (self.semantic_token, self.target_camera_token, self.target_register_token,
                 self.target_patch_token, self.target_pos_embed):
         nn.init.normal_(t, std=TOKEN_INIT_STD)
+      if self.hypothesis_token is not None:
+        nn.init.normal_(self.hypothesis_token, std=HYPOTHESIS_TOKEN_STD)
 
   # ------------------------------------------------------------------------------------------------ tokens
 
@@ -490,6 +508,8 @@ class IPerceiveReference(VGGTReference):
         cue = grounding_cue(out["grounding"], out["world_points"], frame_mask, (H, W))
         camera_in = last.clone()
         camera_in[:, S, 0] = last[:, S, 0] + self.target_grounding_mlp(cue)
+      if self.hypothesis_token is not None:
+        return self._hypotheses(out, camera_in, frame_mask)
       poses = self.camera_head(camera_in, full_mask)
       if self.model_cfg.target_aim:  # grounded points, start-camera frame
         target_3d, vis = grounded_points(out["grounding"], out["world_points"], frame_mask)
@@ -497,6 +517,31 @@ class IPerceiveReference(VGGTReference):
         poses = [aim_target(p, target_3d, vis, c.target_approach, c.target_stand, c.target_aim_always)
                  for p in poses]
       out.update(pose_enc_list=poses, pose_enc=poses[-1], target_pose_enc=poses[-1][:, -1])
+    return out
+
+  def _hypotheses(self, out: dict, camera_in: torch.Tensor, frame_mask: torch.Tensor) -> dict:
+    """cfg.target_hypotheses K > 1: frames [observed 0..S-1, hypothesis 0..K-1] into the camera head, the
+    hypotheses being the target's camera token plus hypothesis_token[k]; the hypotheses aimed one by one
+    (with target_aim); scores = hypothesis_score(camera_head.token_norm(target camera token)); the target slot
+    of pose_enc the argmax-score hypothesis."""
+    c = self.model_cfg
+    B, S = frame_mask.shape
+    K = c.target_hypotheses
+    observed = camera_in[:, :S, :1]  # the camera head reads token 0 of each frame
+    copies = camera_in[:, S:S + 1, :1] + self.hypothesis_token[None, :, None, :]  # [B, K, 1, 2C]
+    mask = torch.cat([frame_mask, torch.ones(B, K, dtype=torch.bool)], dim=1)
+    poses = self.camera_head(torch.cat([observed, copies], dim=1), mask)
+    hyps = [p[:, S:] for p in poses]
+    if c.target_aim:
+      target_3d, vis = grounded_points(out["grounding"], out["world_points"], frame_mask)
+      hyps = [aim_hypotheses(h, target_3d, vis, c.target_approach, c.target_stand, c.target_aim_always)
+              for h in hyps]
+    scores = self.hypothesis_score(self.camera_head.token_norm(camera_in[:, S, 0]))  # [B, K]
+    best = scores.argmax(dim=1)
+    rows = torch.arange(B)
+    chosen = [torch.cat([p[:, :S], h[rows, best][:, None]], dim=1) for p, h in zip(poses, hyps)]
+    out.update(pose_enc_list=chosen, pose_enc=chosen[-1], target_pose_enc=chosen[-1][:, -1],
+               target_hypotheses_list=hyps, target_hypotheses=hyps[-1], target_scores=scores)
     return out
 
   # ------------------------------------------------------------------------------------------------ files
@@ -548,7 +593,7 @@ def load_strict_iperceive(model: IPerceiveReference, sd: Mapping[str, torch.Tens
 # fusion clearly moves every output.
 PERTURB_EXTRA = {"semantic_token": (0.0, 1.0), "target_camera_token": (0.0, 1.0),
                  "target_register_token": (0.0, 1.0), "target_patch_token": (0.0, 1.0),
-                 "target_pos_embed": (0.0, 0.5), "gamma": (0.0, 0.5)}
+                 "target_pos_embed": (0.0, 0.5), "gamma": (0.0, 0.5), "hypothesis_token": (0.0, 1.0)}
 
 
 def perturbed_state_dict(cfg: IPerceiveConfig, seed: int, layerscale: float = 0.3) -> dict[str, torch.Tensor]:

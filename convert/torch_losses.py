@@ -14,6 +14,10 @@ T = observed frames + target):
   grounding   heatmap (cross-entropy to a Gaussian at the target point, visible frames), visibility
               (BCE, valid frames), coord (soft-argmax L1 in [0, 1] image units, visible frames)
   mask        pixel-wise BCE + soft dice
+  hypotheses  (K > 1 target hypotheses in the outputs) best-of-K: the camera terms with the winning hypothesis
+              (least stage-weighted target error) as the target, times 1 - hypothesis_relax, plus
+              hypothesis_relax times their mean over the K hypotheses as the target; hypothesis_score, the
+              scores' cross-entropy against the winner
 All in float32; a term with nothing to supervise is 0.
 """
 
@@ -22,10 +26,11 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from ipjax.losses import WEIGHTED_TERMS, LossConfig
+from ipjax.losses import HYPOTHESIS_TERMS, WEIGHTED_TERMS, LossConfig
 
 __all__ = ["LossConfig", "camera_centre", "camera_loss", "quantile_filtered_mean", "gradient_loss",
-           "regression_loss", "gaussian_heatmap", "grounding_loss", "mask_loss", "total_loss"]
+           "regression_loss", "gaussian_heatmap", "grounding_loss", "mask_loss", "total_loss",
+           "hypotheses_camera_loss"]
 
 
 def _finite(x: torch.Tensor) -> torch.Tensor:
@@ -82,6 +87,43 @@ def camera_loss(pose_enc_list: list[torch.Tensor], gt_pose_enc: torch.Tensor, po
   out = {"camera_T": (t_sum / n).clamp(-100.0, 100.0), "camera_R": (r_sum / n).clamp(-100.0, 100.0),
          "camera_FL": (fl_sum / n).clamp(-100.0, 100.0)}
   out["camera"] = out["camera_T"] + out["camera_R"] + cfg.camera_fov_weight * out["camera_FL"]
+  return out
+
+
+def hypotheses_camera_loss(pose_enc_list: list[torch.Tensor], hypotheses_list: list[torch.Tensor],
+                           scores: torch.Tensor, gt_pose_enc: torch.Tensor, pose_mask: torch.Tensor,
+                           cfg: LossConfig) -> dict[str, torch.Tensor]:
+  """Best-of-K: hypotheses_list n stages [B, K, 9], scores [B, K]; the rest as camera_loss.
+
+  Per sample and hypothesis the target error is sum over stages of 0.6^(n-1-i) (mean |dt| over 3, or of the
+  centres with target_centre, clamped at 100; L1 of q over 4 (the nearer of q, -q with
+  rotation_sign_invariant) / 4; fov weight * mean |dFoV|); the winner is its argmin (detached)."""
+  n, K = len(pose_enc_list), hypotheses_list[0].shape[1]
+  gt = gt_pose_enc[:, -1:].float()  # [B, 1, 9], against every hypothesis
+  err = torch.zeros(scores.shape)
+  for i, h in enumerate(hypotheses_list):
+    h = h.detach().float()
+    d = (h - gt).abs()
+    t = (camera_centre(h) - camera_centre(gt.expand_as(h))).abs() if cfg.target_centre else d[..., :3]
+    r = _finite(d[..., 3:7]).sum(-1)
+    if cfg.rotation_sign_invariant:
+      r = torch.minimum(r, _finite((h[..., 3:7] + gt[..., 3:7]).abs()).sum(-1))
+    e = _finite(t).clamp(max=100.0).mean(-1) + r / 4 + cfg.camera_fov_weight * _finite(d[..., 7:]).mean(-1)
+    err = err + cfg.camera_stage_gamma ** (n - 1 - i) * e
+  winner = err.argmin(dim=1)  # [B]
+  rows = torch.arange(winner.shape[0])
+
+  def with_target(j):  # j: [B] hypothesis index per sample
+    return [torch.cat([p[:, :-1], h[rows, j][:, None].to(p.dtype)], dim=1)
+            for p, h in zip(pose_enc_list, hypotheses_list)]
+
+  out = camera_loss(with_target(winner), gt_pose_enc, pose_mask, cfg)
+  if cfg.hypothesis_relax:
+    each = [camera_loss(with_target(torch.full_like(winner, j)), gt_pose_enc, pose_mask, cfg) for j in range(K)]
+    out = {key: (1 - cfg.hypothesis_relax) * v + cfg.hypothesis_relax * sum(e[key] for e in each) / K
+           for key, v in out.items()}
+  ce = F.cross_entropy(scores.float(), winner, reduction="none")
+  out["hypothesis_score"] = masked_mean(ce, pose_mask[:, -1])
   return out
 
 
@@ -196,7 +238,10 @@ def total_loss(outputs: dict, batch: dict, cfg: LossConfig, patch: int) -> tuple
   has_target_mask [B] (the layout of ipjax/data/pipeline.py)."""
   metrics: dict = {}
   frame_mask = batch["pose_mask"].bool()
-  if cfg.camera and "pose_enc_list" in outputs:
+  if cfg.camera and "target_hypotheses_list" in outputs:
+    metrics.update(hypotheses_camera_loss(outputs["pose_enc_list"], outputs["target_hypotheses_list"],
+                                          outputs["target_scores"], batch["pose_enc"], frame_mask, cfg))
+  elif cfg.camera and "pose_enc_list" in outputs:
     metrics.update(camera_loss(outputs["pose_enc_list"], batch["pose_enc"], frame_mask, cfg))
   if cfg.depth and "depth" in outputs:
     metrics.update(regression_loss(outputs["depth"], outputs["depth_conf"], batch["depth"][..., None],
@@ -210,7 +255,7 @@ def total_loss(outputs: dict, batch: dict, cfg: LossConfig, patch: int) -> tuple
                                   frame_mask, has_target, tuple(batch["depth"].shape[-2:]), patch, cfg))
   if cfg.mask and "mask_logits" in outputs:
     metrics.update(mask_loss(outputs["mask_logits"], batch["target_mask"], frame_mask, has_target, cfg))
-  total = sum(getattr(cfg, name) * metrics[name] for name in WEIGHTED_TERMS
+  total = sum(getattr(cfg, name) * metrics[name] for name in WEIGHTED_TERMS + HYPOTHESIS_TERMS
               if getattr(cfg, name) and name in metrics)
   metrics["total"] = total
   return total, metrics

@@ -6,7 +6,9 @@
 Methods: the model (`--checkpoint`, with precomputed KV from `--kv` or the VLM on the fly from `--vlm`)
 and any baselines (`--baseline start|nbv|face`, `ipjax.baselines`); `--other-instruction` adds the model
 given another case's instruction, a control for how much it uses the language; `--refine` adds the
-model's views refined against its own predicted geometry (`ipjax.refine`, method `model_refined`). Cases
+model's views refined against its own predicted geometry (`ipjax.refine`, method `model_refined`); a model
+with K > 1 target hypotheses is its top-scoring one (`model`) and adds `model_best_of_k`, its hypothesis of
+highest F1 against the ground truth, ties by e_r (`BestOfK`, an oracle bound). Cases
 are grouped by scene, so each scene's occupancy grid, surface voxels and distance transform are built
 once (`metrics.SceneGrid`); per case every method predicts one camera-to-world pose in the world frame (the
 model's normalised output times the loader's `scale`, composed with the start camera), the predicted
@@ -101,7 +103,49 @@ class ModelMethod:
     if "refine" in p:  # the refinement's own seconds count in the method's time (the paper's runtime rule)
       info["time_s"] += p["refine"]["seconds"]
       info["refine"] = p["refine"]
+    if "hypotheses" in p:  # K > 1: every hypothesis, ranked (world frame); BestOfK reads the plain call's
+      info["hypotheses"] = [{"rank": h["rank"], "score": h["score"], "cam_to_world": h["cam_to_world"].tolist()}
+                            for h in p["hypotheses"]]
+      if instruction_of is None and refine is None:
+        self.last_hypotheses = (case.sample.sample_id, dict(info))  # a copy: the evaluator pops time_s
     return p["cam_to_world"], info
+
+
+class BestOfK:
+  """A model with K > 1 target hypotheses (IPerceiveConfig.target_hypotheses) judged by its best one: per case
+  the hypothesis of highest F1 against the ground-truth view, ties (such as several at F1 0) broken by the
+  smaller e_r. An oracle (it looks at the ground truth), so an upper bound for a chooser better than the
+  model's own scores, not a method a robot could run; the model's own pick is the `model` row. Its time is
+  the model's (one forward gives every hypothesis)."""
+
+  name = "model_best_of_k"
+
+  def __init__(self, model: ModelMethod):
+    self.model, self.k = model, model.predictor.cfg.target_hypotheses
+    self.label, self.includes_vlm = f"{model.label}, best of {self.k} (oracle)", model.includes_vlm
+
+  def __call__(self, case: Case) -> tuple[np.ndarray, dict]:
+    s = case.sample
+    last = getattr(self.model, "last_hypotheses", None)
+    if last is not None and last[0] == s.sample_id:  # the model row's forward of this same case
+      info = last[1]
+    else:
+      info = self.model(case)[1]
+    start = s.cam_to_world[0][:3, 3]
+    vis_gt = case.grid.visible(s.cam_to_world[-1], s.intrinsics[-1], s.frame_size, reachable_from=start)
+    judged = []
+    for h in info["hypotheses"]:
+      c2w = np.asarray(h["cam_to_world"], np.float64)
+      if not np.all(np.isfinite(c2w)):
+        judged.append((-1.0, math.inf))
+        continue
+      vis = case.grid.visible(c2w, s.intrinsics[-1], s.frame_size, reachable_from=start)
+      judged.append((metrics.voxel_f1(vis_gt, vis)["f1"], float(metrics.rotation_error_deg(c2w, s.cam_to_world[-1]))))
+    best = min(range(len(judged)), key=lambda j: (-judged[j][0], judged[j][1]))
+    chosen = info["hypotheses"][best]
+    return np.asarray(chosen["cam_to_world"], np.float64), {
+        "time_s": info["time_s"], "chosen_rank": chosen["rank"], "chosen_score": chosen["score"],
+        "f1_by_rank": [f for f, _ in judged], "e_r_by_rank": [e for _, e in judged]}
 
 
 class RefinedModel:
@@ -477,6 +521,8 @@ def main(argv=None) -> int:
       raise EvalError("--refine needs --checkpoint")
     if a.checkpoint:
       methods["model"] = make_model_method(a)
+      if methods["model"].predictor.cfg.target_hypotheses > 1:  # the top-1 is "model"; the best of K beside it
+        methods[BestOfK.name] = BestOfK(methods["model"])
       if a.other_instruction:
         methods[OtherInstruction.name] = OtherInstruction(methods["model"], a.data, a.split)
       if a.refine:

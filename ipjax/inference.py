@@ -217,6 +217,9 @@ class Prediction:
   # With refinement (`ipjax.refine`): status, metres moved, degrees turned, the constraints the unrefined
   # camera broke and its pose; `cam_to_world` is then the refined one.
   refinement: dict | None = None
+  # K > 1 target hypotheses (`Predictor.ranked_hypotheses`), best first; the first is `cam_to_world` before any
+  # refinement. Empty for a single-pose model.
+  hypotheses: list[dict] = dataclasses.field(default_factory=list)
 
   def to_json(self) -> dict:
     """JSON-able dict: the pose as 4x4, quaternion (xyzw, of the camera-to-world rotation), translation
@@ -240,6 +243,12 @@ class Prediction:
       out["world"] = pose(self.world_cam_to_world)
     if self.refinement is not None:
       out["refinement"] = self.refinement
+    if self.hypotheses:  # ranked by score, in the target's frame and units (and the world frame when given)
+      out["hypotheses"] = [
+          {"rank": h["rank"], "score": h["score"], "logit": h["logit"], **pose(h["cam_to_world"]),
+           "fov_deg": {"horizontal": h["fov_deg"][0], "vertical": h["fov_deg"][1]},
+           **({"world": pose(h["world_cam_to_world"])} if "world_cam_to_world" in h else {})}
+          for h in self.hypotheses]
     return json_safe(out)
 
 
@@ -366,6 +375,8 @@ class Predictor:
       images, frame_mask, kv = model_inputs(batch, patch)
       out = nnx.merge(graphdef, state)(images, frame_mask, kv)
       res = {"pose_enc": out["pose_enc"]}
+      if "target_hypotheses" in out:  # K > 1 target hypotheses (IPerceiveConfig.target_hypotheses)
+        res["target_hypotheses"], res["target_scores"] = out["target_hypotheses"], out["target_scores"]
       if "depth" in out:  # only the start frame's depth is used (depth alignment); XLA drops the rest
         res["start_depth"] = out["depth"][:, 0, ..., 0]
       if with_geometry and "world_points" in out:  # what `ipjax.refine` judges a view against
@@ -497,7 +508,9 @@ class Predictor:
     the sample's target intrinsics (the robot's camera).
     Returns per sample: `cam_to_world` [4, 4] in the sample's world frame (metres), `relative` [4, 4]
     in the start frame (metres), `fov_deg` (h, w) of the predicted view, `scale`, and `timings`; with
-    refine also `refine` (status, metres moved, degrees turned, the constraints broken before).
+    refine also `refine` (status, metres moved, degrees turned, the constraints broken before); with K > 1
+    target hypotheses also `hypotheses` (`ranked_hypotheses`, unrefined: `relative` in the start frame and
+    `cam_to_world` in the world frame, metres).
     """
     kv_list, vlm_s = self._kv_for(samples, kvs)
     batch = self.batch(samples, kv_list, max_frames)
@@ -510,6 +523,11 @@ class Predictor:
       scale = float(batch["scale"][i])
       rel[:3, 3] *= scale
       extra, t0 = {}, time.perf_counter()
+      if "target_hypotheses" in out:  # ranked, unrefined; "relative": start frame, "cam_to_world": the world's
+        extra["hypotheses"] = [
+            {k: v for k, v in h.items() if k != "world_cam_to_world"}
+            | {"relative": h["cam_to_world"], "cam_to_world": h["world_cam_to_world"]}
+            for h in self.ranked_hypotheses(out, i, hw, scale, s.cam_to_world[0])]
       if refine is not None:
         r = self.refine_view(out, batch, i, rel, s.intrinsics[-1], s.frame_size, scale, refine)
         rel = r.cam_to_world
@@ -614,10 +632,36 @@ class Predictor:
                    "preprocess": prep_s / len(requests), "compile": self.last_compile_s},
           intrinsics_source="given" if req.intrinsics is not None else "predicted", frames_used=n_obs,
           warnings=warnings, refinement=refinement))
+      preds[-1].hypotheses = self.ranked_hypotheses(out, i, hw, scale, req.start_pose)
     post_s = time.perf_counter() - t0
     for p in preds:
       p.timings["postprocess"] = post_s / len(requests)
     return preds
+
+  def ranked_hypotheses(self, out: dict[str, np.ndarray], i: int, hw: tuple[int, int], scale: float | None,
+                        start_pose: np.ndarray | None = None) -> list[dict]:
+    """Sample i's K target hypotheses (IPerceiveConfig.target_hypotheses > 1), best score first; the first is
+    the model's prediction (before any refinement). Per hypothesis: `rank` (1 = best), `index` (its slot in
+    the model), `score` (softmax probability over the K), `logit`, `cam_to_world` [4, 4] in the start camera's
+    frame (translations times `scale`, metres per model unit, when given), `fov_deg` (horizontal, vertical),
+    and with a `start_pose` (camera-to-world [4, 4]) `world_cam_to_world`. [] for a single-pose model."""
+    if "target_hypotheses" not in out:
+      return []
+    logits = np.asarray(out["target_scores"][i], np.float64)  # [K]
+    probs = np.exp(logits - logits.max())
+    probs /= probs.sum()
+    c2w, fov = self._decode(out["target_hypotheses"][i], hw)  # [K, 4, 4], [K, 2] radians
+    ranked = []
+    for rank, k in enumerate(np.argsort(-logits, kind="stable")):  # ties: the lower slot, as the model's argmax
+      pose = c2w[k].copy()
+      if scale is not None:
+        pose[:3, 3] *= scale
+      h = {"rank": rank + 1, "index": int(k), "score": float(probs[k]), "logit": float(logits[k]),
+           "cam_to_world": pose, "fov_deg": tuple(float(v) for v in np.degrees(fov[k]))}
+      if start_pose is not None:
+        h["world_cam_to_world"] = np.asarray(start_pose, np.float64) @ pose
+      ranked.append(h)
+    return ranked
 
   def _warnings(self, frames: int, input_hw: tuple[int, int], fov_deg: tuple[float, float],
                 given_k: bool) -> list[str]:

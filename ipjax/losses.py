@@ -4,7 +4,9 @@
   gamma^(n-1-i); T (translation, clamped at 100), R (quaternion) and FL (the two FoVs) averaged over
   valid frames (observed and target), summed over stages and divided by n; camera = T + R + 0.5 FL.
   With `target_centre` the target frame's T compares camera centres instead, with
-  `rotation_sign_invariant` R takes the nearer of q and -q (LossConfig).
+  `rotation_sign_invariant` R takes the nearer of q and -q (LossConfig). With K > 1 target hypotheses
+  (IPerceiveConfig.target_hypotheses) best-of-K: the winning hypothesis is the target
+  (`hypotheses_camera_loss`), and `hypothesis_score` is the scores' cross-entropy against the winner.
 - depth / point: VGGT's regression loss (its training code): e = ||gt - pred||_2 over channels
   at valid pixels; confidence term gamma*e*c - alpha*log(c) and the plain e, each clamped at 100 and
   quantile-filtered (values below the nearest-rank 98th percentile, when more than 1000 remain), then
@@ -48,6 +50,12 @@ class LossConfig:
   # standardised quaternions (w >= 0) flip sign across a 180-degree turn, so for targets behind the start
   # L1 sees two opposite answers for one pose and regresses to their mean, a rotation of neither.
   rotation_sign_invariant: bool = False
+  # K > 1 target hypotheses (IPerceiveConfig.target_hypotheses), trained best-of-K: the camera loss takes the
+  # target's winner (the hypothesis of least target camera error) with weight 1 - hypothesis_relax and every
+  # hypothesis with hypothesis_relax / K (a small pull on the losers, so none is left where no sample reaches
+  # it, a dead hypothesis); `hypothesis_score` weights the cross-entropy of the scores against the winner.
+  hypothesis_score: float = 0.1
+  hypothesis_relax: float = 0.05
   camera_stage_gamma: float = 0.6
   camera_fov_weight: float = 0.5
   conf_gamma: float = 1.0
@@ -101,6 +109,50 @@ def camera_loss(pose_enc_list: list[Array], gt_pose_enc: Array, pose_mask: Array
     totals["camera_FL"] += w * masked_mean(_finite(diff[..., 7:]), _broadcast_mask(pose_mask, diff[..., 7:]))
   out = {k: jnp.clip(v / n, -100.0, 100.0) for k, v in totals.items()}
   out["camera"] = out["camera_T"] + out["camera_R"] + cfg.camera_fov_weight * out["camera_FL"]
+  return out
+
+
+def target_pose_error(pred: Array, gt: Array, cfg: LossConfig) -> Array:
+  """Per-sample camera error of target poses `pred [B, K, 9]` against `gt [B, 9]`: `[B, K]`, the target
+  frame's share of `camera_loss` (T + R + fov weight * FL, each averaged over its components, with the
+  target_centre and rotation_sign_invariant switches as there)."""
+  pred = pred.astype(jnp.float32)
+  gt = jnp.broadcast_to(gt[:, None], pred.shape)
+  diff = jnp.abs(pred - gt)
+  t = jnp.abs(camera_centre(pred) - camera_centre(gt)) if cfg.target_centre else diff[..., :3]
+  r = _finite(diff[..., 3:7]).sum(-1)
+  if cfg.rotation_sign_invariant:  # the nearer of q and -q
+    r = jnp.minimum(r, _finite(jnp.abs(pred[..., 3:7] + gt[..., 3:7])).sum(-1))
+  return (jnp.minimum(_finite(t), 100.0).mean(-1) + r / 4.0
+          + cfg.camera_fov_weight * _finite(diff[..., 7:]).mean(-1))
+
+
+def hypotheses_camera_loss(pose_enc_list: list[Array], hypotheses_list: list[Array], scores: Array,
+                           gt_pose_enc: Array, pose_mask: Array, cfg: LossConfig) -> dict:
+  """Best-of-K camera loss (LossConfig.hypothesis_relax, hypothesis_score).
+
+  pose_enc_list: n stages of `[B, T, 9]` (the target slot, last, is replaced); hypotheses_list: n stages of
+  `[B, K, 9]`; scores `[B, K]` logits; gt `[B, T, 9]`; pose_mask `[B, T]`. The winner per sample is the
+  hypothesis of least stage-weighted target error (`target_pose_error`, no gradient through the choice);
+  camera* terms are `camera_loss` with the winner as the target, times 1 - relax, plus relax times their mean
+  over the K hypotheses as the target (the observed frames' share is then counted once);
+  `hypothesis_score` is the cross-entropy of the scores against the winner over samples with a target pose.
+  """
+  n, k = len(pose_enc_list), hypotheses_list[0].shape[1]
+  err = sum(cfg.camera_stage_gamma ** (n - 1 - i) * target_pose_error(h, gt_pose_enc[:, -1], cfg)
+            for i, h in enumerate(hypotheses_list))
+  winner = jnp.argmin(jax.lax.stop_gradient(err), axis=1)  # [B]
+  pick = lambda h: jnp.take_along_axis(h, winner[:, None, None], axis=1)[:, 0]
+  with_target = lambda t: [jnp.asarray(p).at[:, -1].set(t(h).astype(p.dtype))
+                           for p, h in zip(pose_enc_list, hypotheses_list)]
+  out = camera_loss(with_target(pick), gt_pose_enc, pose_mask, cfg)
+  if cfg.hypothesis_relax:
+    each = [camera_loss(with_target(lambda h, j=j: h[:, j]), gt_pose_enc, pose_mask, cfg) for j in range(k)]
+    out = {key: (1.0 - cfg.hypothesis_relax) * v + cfg.hypothesis_relax * sum(e[key] for e in each) / k
+           for key, v in out.items()}
+  logits = scores.astype(jnp.float32)
+  ce = jax.nn.logsumexp(logits, axis=1) - jnp.take_along_axis(logits, winner[:, None], axis=1)[:, 0]
+  out["hypothesis_score"] = masked_mean(ce, pose_mask[:, -1])
   return out
 
 
@@ -203,6 +255,7 @@ def mask_loss(logits: Array, target: Array, frame_mask: Array, has_target: Array
 # --------------------------------------------------------------------------------------------- total
 
 WEIGHTED_TERMS = ("camera", "depth", "point", "heatmap", "visibility", "coord", "mask")
+HYPOTHESIS_TERMS = ("hypothesis_score",)  # weighted like the others, present only with K > 1 hypotheses
 
 
 def total_loss(outputs: dict, batch: dict, cfg: LossConfig, patch: int) -> tuple[Array, dict]:
@@ -214,7 +267,10 @@ def total_loss(outputs: dict, batch: dict, cfg: LossConfig, patch: int) -> tuple
   """
   metrics: dict = {}
   frame_mask = batch["pose_mask"]
-  if cfg.camera and "pose_enc_list" in outputs:
+  if cfg.camera and "target_hypotheses_list" in outputs:  # K > 1 hypotheses: best-of-K
+    metrics.update(hypotheses_camera_loss(outputs["pose_enc_list"], outputs["target_hypotheses_list"],
+                                          outputs["target_scores"], batch["pose_enc"], frame_mask, cfg))
+  elif cfg.camera and "pose_enc_list" in outputs:
     metrics.update(camera_loss(outputs["pose_enc_list"], batch["pose_enc"], frame_mask, cfg))
   if cfg.depth and "depth" in outputs:
     metrics.update(regression_loss(outputs["depth"], outputs["depth_conf"], batch["depth"][..., None],
@@ -229,6 +285,7 @@ def total_loss(outputs: dict, batch: dict, cfg: LossConfig, patch: int) -> tuple
     metrics.update(g)
   if cfg.mask and "mask_logits" in outputs:
     metrics.update(mask_loss(outputs["mask_logits"], batch["target_mask"], frame_mask, has_target, cfg))
-  total = sum(getattr(cfg, name) * metrics[name] for name in WEIGHTED_TERMS if getattr(cfg, name) and name in metrics)
+  total = sum(getattr(cfg, name) * metrics[name] for name in WEIGHTED_TERMS + HYPOTHESIS_TERMS
+              if getattr(cfg, name) and name in metrics)
   metrics["total"] = total
   return total, metrics

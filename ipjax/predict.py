@@ -19,6 +19,9 @@ inputs and a top-down view (start-camera x-z plane) of the start, context and pr
 `--refine` (with `--start-depth`) moves the predicted camera the least that keeps it `--body-radius`
 metres from the model's own predicted surfaces, in space the observed cameras saw through, with the
 grounded target in sight and in view (`ipjax.refine`); the JSON's `refinement` says what it changed.
+A model with K > 1 target hypotheses (IPerceiveConfig.target_hypotheses) predicts its highest-scoring one as
+`target`; the JSON's `hypotheses` lists all K ranked by score (softmax probability; rank 1 is the target,
+before any refinement), and `--plot` draws the others too.
 
 Progress (each phase and its seconds) and warnings (inputs outside what the model was trained on, a
 degenerate predicted field of view; also in the JSON's `warnings`) go to stderr; stdout is the JSON.
@@ -250,6 +253,9 @@ def plot_prediction(path: str, req, pred, image_names) -> None:
   for i, c in enumerate(pred.context_cam_to_world[1:]):
     cams.append((c, fov_start, "tab:gray", "context (predicted)" if i == 0 else None))
   cams.append((pred.cam_to_world, math.radians(pred.fov_deg[0]), "tab:red", "target (predicted)"))
+  for j, h in enumerate(pred.hypotheses[1:]):  # K > 1: the lower-ranked hypotheses
+    cams.append((h["cam_to_world"], math.radians(h["fov_deg"][0]), "tab:orange",
+                 "other hypotheses" if j == 0 else None))
   units = "m" if pred.units == "metres" else "model units"
   plots.topdown(axes[n], cams, (0, 2), (f"x ({units})", f"z forward ({units})"))
   axes[n].set_title("top-down, start camera frame", fontsize=8)

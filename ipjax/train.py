@@ -253,6 +253,16 @@ def pose_errors(pred_pose_enc: jax.Array, batch: dict) -> dict:
           "start_r_err_deg": geometry.rotation_angle_deg(start_e[..., :3, :3], gt_e[..., :3, :3]).mean()}
 
 
+def best_hypothesis_errors(hypotheses: jax.Array, batch: dict) -> dict:
+  """K > 1 target hypotheses `[B, K, 9]`: the errors of the hypothesis nearest the ground truth (each error
+  minimised over the K on its own), an oracle bound beside `pose_errors`' top-1."""
+  hw = batch["depth"].shape[-2:]
+  pred_e, _ = geometry.pose_encoding_to_extri_intri(hypotheses, hw)  # [B, K, 3, 4]
+  gt_e = jnp.broadcast_to(batch["extrinsics"][:, -1:], pred_e.shape)
+  return {"best_of_k_t_err": geometry.translation_distance(pred_e, gt_e).min(1).mean(),
+          "best_of_k_r_err_deg": geometry.rotation_angle_deg(pred_e[..., :3, :3], gt_e[..., :3, :3]).min(1).mean()}
+
+
 # ============================================================================ the run
 
 @dataclasses.dataclass
@@ -402,7 +412,8 @@ def build(config, workdir: str, devices=None, abstract_only: bool = False) -> Ru
   def eval_step(state, frozen_p, batch):
     out = forward({**state["params"], **frozen_p}, batch, None)
     _, metrics = losses.total_loss(out, loss_targets(batch), loss_cfg, patch)
-    return {**metrics, **pose_errors(out["target_pose_enc"], batch)}
+    best = best_hypothesis_errors(out["target_hypotheses"], batch) if "target_hypotheses" in out else {}
+    return {**metrics, **pose_errors(out["target_pose_enc"], batch), **best}
 
   frozen_sh = {k: param_sh[k] for k in frozen}
   train_step = jax.jit(train_step, in_shardings=(state_sh, frozen_sh, batch_sh),

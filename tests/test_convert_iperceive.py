@@ -30,6 +30,9 @@ from ipjax.model.iperceive import IPerceive
 TINY = IPerceiveConfig.tiny()
 SWITCHES = IPerceiveConfig.tiny(observed_read_text=True, target_grounding=True, target_aim=True,
                                 target_stand="start", target_approach=0.3)  # every switch on
+# K = 2 target hypotheses, with the switches they combine with
+HYPOTHESES = IPerceiveConfig.tiny(observed_read_text=True, target_grounding=True, target_aim=True,
+                                  target_aim_always=True, target_hypotheses=2)
 
 
 def numpy_sd(sd: dict) -> dict[str, np.ndarray]:
@@ -73,7 +76,8 @@ def run_cli(module, argv: list[str], capsys) -> tuple[int, str, str]:
 @pytest.mark.parametrize("cfg", [
     IPerceiveConfig(), TINY, IPerceiveConfig.tiny(fusion_query_heads=4, semantic_pool=2),
     IPerceiveConfig.tiny(fusion="linear", fusion_layers=(3,), vlm_layers=(35,)),
-    IPerceiveConfig.tiny(grounding_head=False, geometry=GeometryConfig.tiny(depth_head=False)), SWITCHES])
+    IPerceiveConfig.tiny(grounding_head=False, geometry=GeometryConfig.tiny(depth_head=False)), SWITCHES,
+    HYPOTHESES])
 def test_config_round_trips_through_json(cfg):
   data = json.loads(json.dumps(to_dict(cfg)))
   back = from_dict(IPerceiveConfig, data)
@@ -99,7 +103,7 @@ def test_config_from_dict_rejects_unknown_fields_and_fills_defaults():
 @pytest.mark.parametrize("cfg", [TINY, IPerceiveConfig.tiny(fusion_query_heads=4),
                                  IPerceiveConfig.tiny(fusion="linear"),
                                  IPerceiveConfig.tiny(mask_head=False, fusion_layers=(), vlm_layers=()),
-                                 SWITCHES])
+                                 SWITCHES, HYPOTHESES, IPerceiveConfig.tiny(target_hypotheses=3)])
 def test_key_table_is_the_reference_state_dict(cfg):
   maps, _ = key_maps(cfg)
   with torch.device("meta"):
@@ -115,6 +119,10 @@ def test_key_table_is_the_reference_state_dict(cfg):
     assert flax_paths["target_grounding_mlp.fc2.weight"] == ("target_grounding_mlp", "fc2", "kernel")
   else:
     assert not cue_keys
+  hyp_keys = {k: v for k, v in want.items() if k.startswith("hypothesis_")}
+  k, c2 = cfg.target_hypotheses, 2 * cfg.geometry.embed_dim
+  assert hyp_keys == ({} if k == 1 else {"hypothesis_token": (k, c2), "hypothesis_score.weight": (k, c2),
+                                         "hypothesis_score.bias": (k,)})
 
 
 def test_full_size_layout_keeps_vggt_keys_and_names_the_new_parts():
@@ -265,6 +273,46 @@ def test_ipjax_to_torch_to_ipjax_with_the_switches_is_bit_identical(tmp_path, ca
   # The visibility logit (a 1-output linear layer) can differ in the last bit between the two loads (torch
   # picks its kernel by the weights' memory layout), and the cue and the aim carry it into the pose.
   torch.testing.assert_close(a["pose_enc"], b["pose_enc"], rtol=1e-5, atol=1e-5)
+
+
+def test_hypotheses_model_converts_both_ways_bit_identically(tmp_path, capsys):
+  """A K = 2 model: torch -> ipjax -> torch and ipjax -> torch -> ipjax are bit-identical, the config (with its
+  target_hypotheses) travels in the metadata, and the exported file runs in the reference like the weights it
+  came from (both hypotheses and their scores). A file of a K = 1 model does not load as K = 2: strict."""
+  sd = perturbed_state_dict(HYPOTHESES, seed=4)
+  src = write_torch_file(tmp_path / "in.safetensors", sd, HYPOTHESES)
+  rc, _, err = run_cli(from_torch, [src, tmp_path / "ckpt"], capsys)
+  assert rc == 0, err
+  params = load_params(str(tmp_path / "ckpt"))
+  np.testing.assert_array_equal(params[("hypothesis_token",)], sd["hypothesis_token"].numpy())
+  np.testing.assert_array_equal(params[("hypothesis_score", "kernel")], sd["hypothesis_score.weight"].numpy().T)
+  assert run_cli(to_torch, [tmp_path / "ckpt", tmp_path / "out.safetensors"], capsys)[0] == 0
+  back = load_file(str(tmp_path / "out.safetensors"))
+  assert sorted(back) == sorted(sd) and all(np.array_equal(back[k], v.numpy()) for k, v in sd.items())
+  assert run_cli(from_torch, [tmp_path / "out.safetensors", tmp_path / "again"], capsys)[0] == 0
+  again = load_params(str(tmp_path / "again"))
+  assert again.keys() == params.keys() and all(np.array_equal(again[k], params[k]) for k in params)
+  with open(tmp_path / "again" / CONFIG_FILE) as f:
+    assert from_dict(IPerceiveConfig, json.load(f)) == HYPOTHESES
+  loaded = IPerceiveReference.from_file(tmp_path / "out.safetensors")
+  assert loaded.model_cfg == HYPOTHESES
+  ref = IPerceiveReference(HYPOTHESES).eval()
+  ref.load_state_dict(sd, strict=True)
+  images = torch.rand(2, 2, 3, 56, 70, generator=torch.Generator().manual_seed(0))
+  kv = tiny_kv(HYPOTHESES, 2, 2, seed=1)
+  with torch.no_grad():
+    a, b = loaded(images, None, kv), ref(images, None, kv)
+  assert a["target_hypotheses"].shape == (2, 2, 9) and a["target_scores"].shape == (2, 2)
+  for key in ("target_hypotheses", "target_scores", "pose_enc"):  # (the aim carries visibility rounding)
+    torch.testing.assert_close(a[key], b[key], rtol=1e-5, atol=1e-5)
+  rc, _, err = run_cli(from_torch, [write_torch_file(tmp_path / "k1.safetensors", without_hypotheses(sd),
+                                                     HYPOTHESES), tmp_path / "k1"], capsys)
+  assert rc == 1 and "missing" in err and "hypothesis_token" in err and len(err.strip().splitlines()) == 1
+
+
+def without_hypotheses(sd: dict) -> dict:
+  """`sd` without the hypothesis parameters (what a K = 1 model's file holds)."""
+  return {k: v for k, v in sd.items() if not k.startswith("hypothesis_")}
 
 
 def test_reference_target_grounding_starts_as_the_camera_head_alone():

@@ -6,7 +6,9 @@ pooled semantic tokens on a grid the pool does not divide; the linear-fusion abl
 padded KV tokens (image tokens past the VLM grid, instruction tokens past the text length), and the
 VLM grids differ between frames, so the 2D positions of the image keys are exercised too. Two more cases
 run the switches beyond the paper (observed frames read the instruction, the grounding cue on the target
-camera token) at two input sizes, and the losses run with their two switches.
+camera token) at two input sizes, and the losses run with their two switches. The K = 2 target-hypotheses case
+(`target_hypotheses`, with the :tiny recipe's aim about each hypothesis's own centre) runs the model, its
+best-of-K loss and that loss's gradients through the camera head.
 """
 
 from __future__ import annotations
@@ -54,6 +56,9 @@ GQA = IPerceiveConfig.tiny(fusion_query_heads=4, semantic_pool=2)
 LINEAR = IPerceiveConfig.tiny(fusion="linear")
 SWITCHES = IPerceiveConfig.tiny(observed_read_text=True, target_grounding=True, target_aim=True,
                                 target_stand="start", target_approach=0.3)  # every switch on
+# K = 2 target hypotheses with the switches they combine with (target_stand "start" they do not).
+HYPOTHESES = IPerceiveConfig.tiny(observed_read_text=True, target_grounding=True, target_aim=True,
+                                  target_aim_always=True, target_hypotheses=2)
 CASES = {
     "one_frame": Case("one_frame", TINY, (84, 112), ((True,),), (((3, 4),),), (5,)),
     "three_frames_padded": Case("three_frames_padded", TINY, (84, 112),
@@ -69,6 +74,8 @@ CASES = {
                                   (((3, 4), (3, 4), (2, 5)), ((3, 4), (2, 5), (0, 0))), (7, 4)),
     "switches_other_size": Case("switches_other_size", SWITCHES, (98, 70), ((True, True), (True, False)),
                                 (((4, 3), (2, 5)), ((4, 2), (0, 0))), (6, 0)),
+    "hypotheses": Case("hypotheses", HYPOTHESES, (84, 112), ((True, True, True), (True, True, False)),
+                       (((3, 4), (3, 4), (2, 5)), ((3, 4), (2, 5), (0, 0))), (7, 4)),
 }
 
 
@@ -111,6 +118,9 @@ def flat_outputs(out: dict) -> dict[str, np.ndarray]:
   flat["target_pose_enc_output"] = np.asarray(out["target_pose_enc"])
   flat.update({f"pose_iter{i}": np.asarray(p) for i, p in enumerate(out["pose_enc_list"])})
   flat.update({f"layer{i}": np.asarray(v) for i, v in out["layers"].items()})
+  if "target_hypotheses" in out:  # K > 1: every hypothesis of every refinement, and the scores
+    flat["target_scores"] = np.asarray(out["target_scores"])
+    flat.update({f"hypotheses_iter{i}": np.asarray(h) for i, h in enumerate(out["target_hypotheses_list"])})
   return flat
 
 
@@ -489,3 +499,73 @@ def test_camera_head_gradients_match_vggt():
           for path, v in nnx.to_flat_state(g_params)}
   got = {k.removeprefix("camera_head."): v for k, v in flax_to_torch(head_maps, flat).items()}
   check_gradients(got, torch_grads(head), min_fraction=0.95)
+
+
+# ----------------------------------------------------------------------------------------------- hypotheses
+
+HYPOTHESIS_TERMS = tuple(t for t in TERMS if t != "total") + ("hypothesis_score", "total")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cfg", [L.LossConfig(), L.LossConfig(target_centre=True, rotation_sign_invariant=True,
+                                                                hypothesis_relax=0.0)])
+def test_hypotheses_loss_matches_reference(results, cfg):
+  """The best-of-K loss, JAX against torch, on the K = 2 case's reference outputs; its two hypotheses differ
+  and the case's ground truth makes each of them the winner somewhere, so the choice is exercised."""
+  _, _, _, want = results("hypotheses")
+  hyps = want["target_hypotheses"].numpy()
+  assert rel_l2(hyps[:, 0], hyps[:, 1]) > 1e-2
+  patch = HYPOTHESES.geometry.patch_size
+  batch = loss_batch(want, seed=7, patch=patch)
+  batch["pose_enc"][:, -1] = hyps[np.arange(len(hyps)), [0, 1]]  # sample 0's winner is hypothesis 0, 1's is 1
+  if cfg.rotation_sign_invariant:
+    batch["pose_enc"] = flip_quaternions(batch["pose_enc"], seed=9)
+  outputs = {**loss_outputs(want), **{k: want[k] for k in ("target_hypotheses_list", "target_scores")}}
+  _, t_metrics = TL.total_loss(outputs, {k: torch.from_numpy(v) for k, v in batch.items()}, cfg, patch)
+  j_outputs = jax.tree.map(lambda v: jnp.asarray(v.numpy()), outputs)
+  _, j_metrics = jax.jit(functools.partial(L.total_loss, cfg=cfg, patch=patch))(j_outputs, batch)
+  assert set(j_metrics) == set(t_metrics) == set(HYPOTHESIS_TERMS)
+  errors = {k: rel_l2(j_metrics[k], t_metrics[k].numpy()) for k in t_metrics}
+  assert max(errors.values()) <= TOL, {k: f"{v:.1e}" for k, v in errors.items() if v > TOL}
+  scores = want["target_scores"].numpy().astype(np.float64)
+  log_p = scores - np.log(np.exp(scores).sum(1, keepdims=True))
+  assert np.isclose(float(t_metrics["hypothesis_score"]), -(log_p[0, 0] + log_p[1, 1]) / 2, rtol=1e-5)
+
+
+def test_hypotheses_gradients_match_reference():
+  """The best-of-K camera and score loss's gradients through the camera head, the hypothesis tokens and the
+  score layer, JAX against torch (cheap: the head on random tokens, K = 2, no aim)."""
+  from flax import nnx
+  cfg = IPerceiveConfig.tiny(target_hypotheses=2)
+  ref, model = pair(cfg)
+  rng = np.random.default_rng(6)
+  c2 = 2 * cfg.geometry.embed_dim
+  tokens = rng.normal(size=(3, 3, 4, c2)).astype(np.float32)  # [B, S+1, P, 2C]; token 0 is read
+  frames = np.array([[True, True], [True, False], [True, True]])
+  full = np.concatenate([frames, np.ones((3, 1), bool)], 1)
+  gt = rng.normal(size=(3, 3, 9)).astype(np.float32)
+  loss_cfg = L.LossConfig(hypothesis_score=1.0)
+  parts = ("camera_head", "hypothesis_token", "hypothesis_score")
+  graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+
+  def loss(params, tokens):
+    out = nnx.merge(graphdef, params, rest)._hypotheses({}, tokens, frames, full)
+    m = L.hypotheses_camera_loss(out["pose_enc_list"], out["target_hypotheses_list"], out["target_scores"], gt,
+                                 full, loss_cfg)
+    return m["camera"] + m["hypothesis_score"]
+
+  g_params, g_tokens = jax.jit(jax.grad(loss, argnums=(0, 1)))(params, tokens)
+  ref.zero_grad(set_to_none=True)
+  t_tokens = torch.from_numpy(tokens).requires_grad_(True)
+  out = ref._hypotheses({}, t_tokens, torch.from_numpy(frames))
+  m = TL.hypotheses_camera_loss(out["pose_enc_list"], out["target_hypotheses_list"], out["target_scores"],
+                                torch.from_numpy(gt), torch.from_numpy(full), loss_cfg)
+  (m["camera"] + m["hypothesis_score"]).backward()
+  assert rel_l2(g_tokens, t_tokens.grad.numpy()) <= GRAD_TOL
+  maps = [m for m in key_maps(cfg)[0] if m.torch_key.startswith(parts)]
+  flat = {tuple(str(p) for p in path): np.asarray(v) for path, v in nnx.to_flat_state(g_params)
+          if str(path[0]) in parts}
+  want = {k: v for k, v in torch_grads(ref).items() if k.startswith(parts)}
+  got = flax_to_torch(maps, flat)
+  assert np.any(want["hypothesis_token"]) and np.any(want["hypothesis_score.weight"])
+  check_gradients(got, want, min_fraction=0.95)

@@ -134,6 +134,16 @@ class IPerceiveConfig:
   # the frame that sees the target best. Where the start frame does not see the target the camera head's own
   # rotation is no better than a guess, and the grounded point, when a context frame shows the target, is.
   target_aim_always: bool = False
+  # K target-pose hypotheses with scores (1 = the paper's single pose). K > 1: the camera head runs over the
+  # observed frames and K copies of the target frame's camera token, each plus its own learned
+  # `hypothesis_token`, so the head's trunk and refinement give K target poses (the copies see each other in
+  # the trunk's attention across frames); `hypothesis_score`, a linear map of the target's normalised camera
+  # token, gives one logit per hypothesis. Trained best-of-K (ipjax/losses.py `hypotheses_camera_loss`):
+  # an instruction such as "look at the sofa" has several good views, and one regressed pose averages them.
+  # The highest-scoring hypothesis is the model's pose (`pose_enc`, `target_pose_enc`). With target_aim every
+  # hypothesis is turned to the grounded point about its own centre, so they differ in where they stand;
+  # target_stand="start" puts every hypothesis at one centre, looking at one point, and is refused.
+  target_hypotheses: int = 1
 
   def __post_init__(self):
     if len(self.fusion_layers) != len(self.vlm_layers):
@@ -154,6 +164,14 @@ class IPerceiveConfig:
       raise ValueError("target_stand and target_aim_always need target_aim")
     if not 0.0 <= self.target_approach < 1.0 or (self.target_approach and self.target_stand != "start"):
       raise ValueError(f"target_approach {self.target_approach} must be in [0, 1) and needs target_stand='start'")
+    if isinstance(self.target_hypotheses, bool) or not isinstance(self.target_hypotheses, int) \
+        or self.target_hypotheses < 1:
+      raise ValueError(f"target_hypotheses must be an integer >= 1, got {self.target_hypotheses!r}")
+    if self.target_hypotheses > 1 and not self.geometry.camera_head:
+      raise ValueError("target_hypotheses > 1 needs the camera head (the hypotheses are its target poses)")
+    if self.target_hypotheses > 1 and self.target_aim and self.target_stand == "start":
+      raise ValueError("target_hypotheses > 1 needs target_stand='camera_head': with 'start' every hypothesis "
+                       "stands at the same centre and looks at the same point, so all K would be one pose")
     if self.vlm_head_dim % 4 or self.semantic_pool < 1:
       raise ValueError("vlm_head_dim must be divisible by 4 and semantic_pool >= 1")
 

@@ -116,6 +116,11 @@ def grounding_cue(grounding: dict, world_points: Array, frame_mask: Array, hw: t
 
 
 AIM_VISIBILITY = 0.5  # the visibility above which `target_aim` turns the target camera
+# Init scale of the hypothesis tokens (added to the target's camera token, whose entries are O(1)). Small: the
+# K copies start as nearly one pose, so once the coordinates all modes share are fitted each copy wins the
+# samples on its side and best-of-K pulls them apart. With 1.0 one copy started better on every coordinate,
+# won every sample and left the other dead (the two-view toy in tests/test_hypotheses.py).
+HYPOTHESIS_TOKEN_STD = 0.05
 
 
 def aim_target(pose_enc: Array, point: Array, vis: Array, approach: float = 0.0, stand: str = "camera_head",
@@ -140,6 +145,19 @@ def aim_target(pose_enc: Array, point: Array, vis: Array, approach: float = 0.0,
   return pose_enc.at[:, -1].set(aimed.astype(pose_enc.dtype))
 
 
+def aim_hypotheses(hypotheses: Array, point: Array, vis: Array, approach: float = 0.0, stand: str = "camera_head",
+                   always: bool = False) -> Array:
+  """`aim_target` applied to each of the K target hypotheses `[B, K, 9]` (each is the target in turn)."""
+  return jnp.stack([aim_target(hypotheses[:, k:k + 1], point, vis, approach, stand, always)[:, 0]
+                    for k in range(hypotheses.shape[1])], axis=1)
+
+
+def select_hypothesis(hypotheses: Array, scores: Array) -> Array:
+  """The highest-scoring of `hypotheses [B, K, 9]` by `scores [B, K]`: `[B, 9]` (the model's pose)."""
+  best = jnp.argmax(scores, axis=1)
+  return jnp.take_along_axis(hypotheses, best[:, None, None], axis=1)[:, 0]
+
+
 class IPerceive(nnx.Module):
   def __init__(self, cfg: IPerceiveConfig = IPerceiveConfig(), *, dtype=jnp.float32,
                attention_impl: str = "auto", remat: str = "none", rngs: nnx.Rngs):
@@ -161,6 +179,10 @@ class IPerceive(nnx.Module):
     self.fusion = stacked_fusion(cfg, dtype, attention_impl, rngs) if cfg.fusion_layers else None
     self.grounding_head = GroundingHead(2 * dim, g.patch_size, rngs=rngs) if cfg.grounding_head else None
     self.mask_head = MaskHead(2 * dim, g.patch_size, rngs=rngs) if cfg.mask_head else None
+    if cfg.target_hypotheses > 1:  # config docstring; absent at K = 1, so the paper's model is unchanged
+      k = cfg.target_hypotheses
+      self.hypothesis_token = nnx.Param(HYPOTHESIS_TOKEN_STD * jax.random.normal(rngs.params(), (k, 2 * dim)))
+      self.hypothesis_score = nnx.Linear(2 * dim, k, rngs=rngs)
     if cfg.target_grounding:  # zero-initialised output: an untrained cue leaves the camera head as VGGT's
       self.target_grounding_mlp = Mlp(GROUNDING_CUE_DIM, 2 * dim, 2 * dim, rngs=rngs)
       self.target_grounding_mlp.fc2.kernel.set_value(jnp.zeros_like(self.target_grounding_mlp.fc2.kernel[...]))
@@ -237,7 +259,9 @@ class IPerceive(nnx.Module):
     - `pose_enc [B, S+1, 9]`, `pose_enc_list` (per refinement), `target_pose_enc [B, 9]`;
     - `depth [B, S+1, H, W, 1]`, `depth_conf`, `world_points [B, S+1, H, W, 3]`, `world_points_conf`;
     - `grounding`: `heatmap [B, S+1, h, w]`, `visibility [B, S+1]`, `point [B, S+1, 2]` (x, y px);
-    - `mask_logits [B, S+1, H, W]`; `layers` {layer: `[B, S+1, P, 2C]`}; `frame_mask [B, S+1]`.
+    - `mask_logits [B, S+1, H, W]`; `layers` {layer: `[B, S+1, P, 2C]`}; `frame_mask [B, S+1]`;
+    - with `target_hypotheses` K > 1 also `target_hypotheses [B, K, 9]`, `target_hypotheses_list` and
+      `target_scores [B, K]` (`_hypotheses`).
     """
     cfg, g = self.cfg, self.cfg.geometry
     b, s = images.shape[:2]
@@ -276,10 +300,39 @@ class IPerceive(nnx.Module):
       if cfg.target_grounding:
         cue = grounding_cue(out["grounding"], out["world_points"], frame_mask, hw)
         camera_in = last.at[:, s, 0].add(self.target_grounding_mlp(cue).astype(last.dtype))
+      if cfg.target_hypotheses > 1:
+        return self._hypotheses(out, camera_in, frame_mask, full_mask)
       poses = self.camera_head(camera_in, full_mask)
       if cfg.target_aim:  # grounded points in the start camera's frame (a context frame's rest on its predicted pose)
         point_3d, vis = grounded_points(out["grounding"], out["world_points"], frame_mask)
         poses = [aim_target(p, point_3d, vis, cfg.target_approach, cfg.target_stand, cfg.target_aim_always)
                  for p in poses]
       out.update(pose_enc_list=poses, pose_enc=poses[-1], target_pose_enc=poses[-1][:, -1])
+    return out
+
+  def _hypotheses(self, out: dict, camera_in: Array, frame_mask: Array, full_mask: Array) -> dict:
+    """K > 1 (IPerceiveConfig.target_hypotheses): the camera head over the S observed frames and K copies of
+    the target frame, each copy's camera token plus its hypothesis token. Adds to `out`:
+
+    - `target_hypotheses_list` (per refinement) of `[B, K, 9]`, `target_hypotheses [B, K, 9]` (the last);
+    - `target_scores [B, K]`: one logit per hypothesis (softmax: how likely each is the best one);
+    - `pose_enc_list` / `pose_enc [B, S+1, 9]` / `target_pose_enc [B, 9]` as at K = 1, the target being the
+      highest-scoring hypothesis (the loss reads the hypotheses, not this selection).
+    """
+    cfg = self.cfg
+    b, s = frame_mask.shape
+    k = cfg.target_hypotheses
+    tokens = camera_in[:, :, :1]  # [B, S+1, 1, 2C]: the camera head reads each frame's camera token only
+    copies = tokens[:, s:] + self.hypothesis_token[...][None, :, None].astype(tokens.dtype)  # [B, K, 1, 2C]
+    mask = jnp.concatenate([full_mask[:, :s], jnp.ones((b, k), bool)], axis=1)
+    poses = self.camera_head(jnp.concatenate([tokens[:, :s], copies], axis=1), mask)  # per stage [B, S+K, 9]
+    hyps = [p[:, s:] for p in poses]
+    if cfg.target_aim:
+      point_3d, vis = grounded_points(out["grounding"], out["world_points"], frame_mask)
+      hyps = [aim_hypotheses(h, point_3d, vis, cfg.target_approach, cfg.target_stand, cfg.target_aim_always)
+              for h in hyps]
+    scores = self.hypothesis_score(self.camera_head.token_norm(camera_in[:, s, 0].astype(jnp.float32)))
+    chosen = [jnp.concatenate([p[:, :s], select_hypothesis(h, scores)[:, None]], axis=1) for p, h in zip(poses, hyps)]
+    out.update(pose_enc_list=chosen, pose_enc=chosen[-1], target_pose_enc=chosen[-1][:, -1],
+               target_hypotheses_list=hyps, target_hypotheses=hyps[-1], target_scores=scores)
     return out
