@@ -7,7 +7,9 @@
 Import: HF_DIR is a Qwen3-VL folder as released (config.json plus `model.safetensors` or sharded
 `model-0000k-of-0000n.safetensors` with `model.safetensors.index.json`; bf16 or f32). OUT becomes an
 Orbax parameter checkpoint (ipjax/checkpoint.py; float32) of `ipjax.vlm.qwen3vl.Qwen3VL`, plus
-`hf_config.json` (the source config.json) and `conversion_report.json`. Strict: every tensor of the
+`hf_config.json` (the source config.json), `conversion_report.json` and the folder's tokenizer,
+image-processor and chat-template files (`COPIED_FILES`: what the Flax VLM needs at inference, so
+`ipjax.predict --vlm OUT` runs without torch). Strict: every tensor of the
 base model (`model.visual.*`, `model.language_model.*`) must be present with its shape and is used
 exactly once; missing, unexpected and mis-shaped keys are all listed. `lm_head.weight` (absent when
 the embeddings are tied, as in the 4B) is skipped: the fusion never reads logits.
@@ -223,6 +225,22 @@ def export_hf(params: Mapping[tuple[str, ...], np.ndarray], config_dict: Mapping
   return {"tensors": len(weight_map), "bytes": total, "shards": n, "dtype": name}
 
 
+# Tokenizer, image-processor and chat-template files an import copies beside the parameters, so the
+# converted folder alone feeds the Flax VLM at inference (ipjax.vlm.flax_kv); config.json is not among them
+# (a converted folder keeps the source config as hf_config.json, which is how it is told from an HF folder).
+COPIED_FILES = ("tokenizer.json", "tokenizer_config.json", "preprocessor_config.json",
+                "special_tokens_map.json", "vocab.json", "merges.txt", "chat_template.json",
+                "chat_template.jinja", "generation_config.json")
+
+
+def copy_processor_files(src: str, out: str) -> list[str]:
+  """Copies the COPIED_FILES the HF folder `src` has into `out`; returns their names."""
+  copied = [n for n in COPIED_FILES if os.path.isfile(os.path.join(src, n))]
+  for name in copied:
+    shutil.copy2(os.path.join(src, name), os.path.join(out, name))
+  return copied
+
+
 def _import_cli(args) -> int:
   from ipjax.checkpoint import save_params
 
@@ -237,6 +255,7 @@ def _import_cli(args) -> int:
   report.update(source=os.path.abspath(args.src), seconds=round(time.time() - t0, 1))
   with open(os.path.join(args.out, "conversion_report.json"), "w") as f:
     json.dump(report, f, indent=2)
+  copy_processor_files(args.src, args.out)
   print(f"converted {report['used']} tensors ({report['params']:,} params), skipped {report['skipped']} "
         f"(lm_head) -> {args.out} in {report['seconds']} s")
   return 0

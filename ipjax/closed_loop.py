@@ -326,7 +326,11 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--data", required=True, help="data directory with scenes/ (ipjax.data.synthetic output)")
   p.add_argument("--split", default="test")
   p.add_argument("--checkpoint", default=None, help="model checkpoint directory (WORKDIR/model)")
-  p.add_argument("--vlm", default=None, help="local Qwen3-VL folder (KV of new views, on the fly)")
+  p.add_argument("--vlm", default=None, help="local Qwen3-VL folder, Hugging Face or converted by python -m "
+                                             "convert.qwen3vl (KV of new views, on the fly)")
+  p.add_argument("--vlm-backend", default=None, choices=("flax", "torch"),
+                 help="flax: the Flax VLM inside the jitted forward, no torch; torch: transformers (default: "
+                      "flax for a converted --vlm, torch for a Hugging Face folder)")
   p.add_argument("--baseline", action="append", default=[], choices=sorted(BASELINES), help="repeatable")
   p.add_argument("--steps", type=int, default=5, help="iterations after the start view")
   p.add_argument("--cases", choices=("hidden", "all"), default="hidden",
@@ -355,10 +359,16 @@ def main(argv=None) -> int:
     if a.checkpoint:
       if not a.vlm:
         raise LoopError("--vlm is required with --checkpoint: the views gathered in the loop need new VLM KV")
-      if a.threads:
+      from ipjax.inference import vlm_backend
+      from ipjax.predict import UsageError, check_vlm_backend
+      try:
+        backend = check_vlm_backend(a, vlm_backend)
+      except UsageError as e:
+        raise LoopError(str(e)) from None
+      if a.threads and backend != "flax":
         import torch
         torch.set_num_threads(a.threads)
-      predictor = Predictor.from_checkpoint(a.checkpoint, vlm_path=a.vlm)
+      predictor = Predictor.from_checkpoint(a.checkpoint, vlm_path=a.vlm, vlm_backend=backend)
       methods["model"] = oracle = ModelMethod(predictor, label=a.name)
     for b in a.baseline:
       methods[b] = BASELINES[b]()

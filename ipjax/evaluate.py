@@ -479,7 +479,11 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--split", default="test")
   p.add_argument("--checkpoint", default=None, help="model checkpoint directory (WORKDIR/model)")
   p.add_argument("--kv", default=None, help="precomputed VLM KV of the data (python -m ipjax.precompute)")
-  p.add_argument("--vlm", default=None, help="local Qwen3-VL folder: compute the KV on the fly instead")
+  p.add_argument("--vlm", default=None, help="local Qwen3-VL folder (Hugging Face, or converted by "
+                                             "python -m convert.qwen3vl): compute the KV on the fly instead")
+  p.add_argument("--vlm-backend", default=None, choices=("flax", "torch"),
+                 help="flax: the Flax VLM inside the jitted forward, no torch; torch: transformers (default: "
+                      "flax for a converted --vlm, torch for a Hugging Face folder)")
   p.add_argument("--baseline", action="append", default=[], choices=sorted(BASELINES),
                  help="a baseline to evaluate too (repeatable)")
   p.add_argument("--out", required=True, help="output directory (runs may share it: the table gathers all)")
@@ -543,9 +547,15 @@ def main(argv=None) -> int:
 
 def make_model_method(a: argparse.Namespace) -> ModelMethod:
   from ipjax.data.schema import SampleError
-  from ipjax.inference import CheckpointError, InputError, Predictor, load_model, load_vlm, read_settings
+  from ipjax.inference import (CheckpointError, InputError, Predictor, load_model, load_vlm, read_settings,
+                               vlm_backend)
+  from ipjax.predict import UsageError, check_vlm_backend
   try:
-    if a.threads:
+    try:
+      backend = check_vlm_backend(a, vlm_backend)
+    except UsageError as e:
+      raise EvalError(str(e)) from None
+    if a.threads and backend != "flax":
       import torch
       torch.set_num_threads(a.threads)
     settings = read_settings(a.checkpoint) if os.path.isdir(a.checkpoint) else None
@@ -557,7 +567,7 @@ def make_model_method(a: argparse.Namespace) -> ModelMethod:
     if a.image_width:
       settings = dataclasses.replace(settings, image_width=a.image_width)
     model, cfg = load_model(a.checkpoint)
-    vlm = load_vlm(a.vlm, cfg, settings) if a.vlm else None
+    vlm = load_vlm(a.vlm, cfg, settings, backend=backend) if a.vlm else None
     return ModelMethod(Predictor(model, cfg, settings, vlm), kv_dir=a.kv, max_frames=a.max_frames,
                        label=a.name)
   except (CheckpointError, InputError, SampleError) as e:

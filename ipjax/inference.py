@@ -17,7 +17,9 @@ Every request goes through the loader's own per-sample transform (`ipjax.data.pi
 and the trainer's batch adapter (`ipjax.train.model_inputs`), so inference sees exactly what
 training saw: the resize rule (width -> image_width, height rounded to the patch size and
 centre-cropped to max_height), the instruction as `Sample.instruction_json()` (the 2D point in 0-1000
-coordinates), the VLM prompt and KV layout of the offline precompute (`ipjax.vlm.hf_kv`). A request
+coordinates), the VLM prompt and KV layout of the offline precompute (`ipjax.vlm.hf_kv`). With a Flax
+VLM (`load_vlm(..., backend="flax")`, `ipjax.vlm.flax_kv`) that KV is computed inside the jitted forward,
+one program with the geometric model, from numpy host inputs, and torch is never imported. A request
 becomes a `Sample` whose target slot holds a copy of the start image as a placeholder: the target is
 supervision only and never reaches the model.
 
@@ -363,6 +365,8 @@ class Predictor:
                settings: InferenceSettings = InferenceSettings(), vlm=None,
                log: Callable[[str], None] | None = None):
     self.cfg, self.settings, self.vlm, self.log = cfg, settings, vlm, log
+    from ipjax.vlm.flax_kv import FlaxVLM
+    self.flax_vlm = isinstance(vlm, FlaxVLM)  # the VLM runs inside the jitted forward (backend "flax")
     self.patch = cfg.geometry.patch_size
     if settings.image_width % self.patch:
       raise CheckpointError(f"image width {settings.image_width} is not a multiple of the patch size "
@@ -370,8 +374,18 @@ class Predictor:
     graphdef, self._state = nnx.split(model)
     patch = self.patch
     from ipjax.train import model_inputs
+    # The Flax VLM (`ipjax.vlm.flax_kv`): its KV is computed in this same program from the batch's `vlm_*`
+    # host inputs, so its parameters are the program's argument beside the geometric model's.
+    vlm_graphdef = None
+    if self.flax_vlm:
+      vlm_graphdef, vlm_state = nnx.split(vlm.model)
+      self._state = (self._state, vlm_state)
 
     def forward(state, batch, with_geometry: bool = False):
+      if vlm_graphdef is not None:
+        from ipjax.vlm.flax_kv import program_kv
+        state, vlm_state = state
+        batch = {**batch, **program_kv(nnx.merge(vlm_graphdef, vlm_state), batch)}
       images, frame_mask, kv = model_inputs(batch, patch)
       out = nnx.merge(graphdef, state)(images, frame_mask, kv)
       res = {"pose_enc": out["pose_enc"]}
@@ -394,10 +408,12 @@ class Predictor:
   @classmethod
   def from_checkpoint(cls, checkpoint_dir: str, vlm_path: str | None = None,
                       settings: InferenceSettings | None = None, vlm_device: str = "cpu",
-                      vlm_dtype: str = "fp32", dtype=jnp.float32) -> "Predictor":
+                      vlm_dtype: str = "fp32", dtype=jnp.float32,
+                      vlm_backend: str | None = None) -> "Predictor":
+    """vlm_backend: "flax", "torch" or None (the folder's default, `ipjax.vlm.flax_kv`)."""
     model, cfg = load_model(checkpoint_dir, dtype=dtype)
     settings = settings or read_settings(checkpoint_dir)
-    vlm = load_vlm(vlm_path, cfg, settings, vlm_device, vlm_dtype) if vlm_path else None
+    vlm = load_vlm(vlm_path, cfg, settings, vlm_device, vlm_dtype, backend=vlm_backend) if vlm_path else None
     return cls(model, cfg, settings, vlm)
 
   def _say(self, line: str) -> None:
@@ -423,8 +439,11 @@ class Predictor:
                                shuffle=False, repeat=False, num_workers=0, extra_frames="subsample", **kw)
 
   def vlm_kv(self, samples: Sequence[Sample]) -> tuple[list[SampleKV], float]:
-    """KV of the samples' observed frames and instructions from the VLM (one forward), and its seconds."""
-    from ipjax.vlm import hf_kv
+    """KV of the samples' observed frames and instructions from the VLM (one forward), and its seconds.
+
+    With the Flax VLM the KV is computed inside the jitted forward instead: this returns its host inputs
+    (`flax_kv.VLMInputs`, which `batch` takes in place of KV) and the seconds of preparing them."""
+    from ipjax.vlm import prompt as hf_kv  # check_instruction, without importing torch
     if self.vlm is None:
       raise InputError("vlm", "the model fuses VLM keys and values: give a VLM folder (--vlm) or "
                               "precomputed KV")
@@ -438,6 +457,9 @@ class Predictor:
         most = self.settings.max_text_tokens
         raise InputError("instruction", f"{n} tokens ({len(s.instruction['text'])} characters); the model "
                                         f"was trained on at most {most} (max_text_tokens): shorten it")
+    if self.flax_vlm:
+      return self.flax_vlm_inputs(samples)
+    from ipjax.vlm import hf_kv
     t0 = time.perf_counter()
     self._say(f"VLM keys and values of {sum(s.num_observed for s in samples)} frames and the instruction ...")
     outs = hf_kv.extract_kv(self.vlm, [(s.observed_images(), s.instruction_json()) for s in samples],
@@ -450,6 +472,9 @@ class Predictor:
   def batch(self, samples: Sequence[Sample], kvs: Sequence[SampleKV] | None,
             max_frames: int | None = None) -> dict[str, np.ndarray]:
     """The loader's per-sample transform (`pipeline.prepare`, evaluation mode) stacked into one batch."""
+    from ipjax.vlm.flax_kv import VLMInputs
+    if isinstance(kvs, VLMInputs):  # the Flax VLM's inputs in place of KV
+      return self.flax_batch(samples, kvs, max_frames)
     most = max(s.num_observed for s in samples)
     max_frames = min(max_frames, most) if max_frames else most  # subsample beyond it, never pad to it
     cfg = self.data_config(max_frames, kvs)
@@ -467,12 +492,13 @@ class Predictor:
     """(outputs as numpy, seconds of the forward alone). Compiles ahead of time on a new input shape
     (its seconds in `last_compile_s`), so the timing excludes compilation. with_geometry: also the
     observed frames' predicted points and the grounded target (`refine_inputs`), a second program."""
-    inputs = {k: batch[k] for k in MODEL_KEYS if k in batch}
+    inputs = {k: batch[k] for k in batch if k in MODEL_KEYS or k.startswith("vlm_")}  # vlm_*: the Flax VLM's
     key = (with_geometry,) + tuple((k, v.shape, str(v.dtype)) for k, v in sorted(inputs.items()))
     self.last_compile_s = 0.0
     if key not in self._compiled:
       hw = "x".join(map(str, inputs["images"].shape[-2:-4:-1]))
-      self._say(f"compiling the geometric model for {inputs['images'].shape[1]} frames of {hw} px (once per "
+      what = "the VLM and the geometric model" if self.flax_vlm else "the geometric model"
+      self._say(f"compiling {what} for {inputs['images'].shape[1]} frames of {hw} px (once per "
                 "input shape; an XLA 'slow_operation_alarm ... Very slow compile?' line meanwhile is only "
                 "its timer) ...")
       t0 = time.perf_counter()
@@ -482,8 +508,31 @@ class Predictor:
     t0 = time.perf_counter()
     out = jax.block_until_ready(self._compiled[key](self._state, inputs))
     seconds = time.perf_counter() - t0
-    self._say(f"geometric forward: {seconds:.2f} s")
+    self._say(f"{'VLM + geometric' if self.flax_vlm else 'geometric'} forward: {seconds:.2f} s")
     return {k: np.asarray(v) for k, v in out.items()}, seconds
+
+  def flax_vlm_inputs(self, samples: Sequence[Sample]):
+    """(`flax_kv.VLMInputs` of the samples, seconds): the Flax VLM's host inputs (tokens, image patches, the
+    token layout), whose KV the jitted forward computes. Instructions are checked by `vlm_kv`."""
+    from ipjax.vlm import flax_kv
+    t0 = time.perf_counter()
+    tok = self.vlm.processor.tokenizer
+    counts = [len(tok(s.instruction_json(), add_special_tokens=False)["input_ids"]) for s in samples]
+    inputs = flax_kv.host_inputs(self.vlm, samples, self.settings.prompt_order, counts, TEXT_BUCKET)
+    seconds = time.perf_counter() - t0
+    self._say(f"VLM inputs of {sum(s.num_observed for s in samples)} frames and the instruction (its keys "
+              f"and values are computed in the forward): {seconds:.2f} s")
+    return inputs, seconds
+
+  def flax_batch(self, samples: Sequence[Sample], inputs,
+                 max_frames: int | None = None) -> dict[str, np.ndarray]:
+    """`batch` without KV plus the Flax VLM's inputs (`flax_kv.VLMInputs`) and which observed frames'
+    KV fill the batch's frame slots (the loader's subsampling beyond them)."""
+    from ipjax.vlm import flax_kv
+    out = self.batch(samples, None, max_frames)
+    out.update(inputs.arrays)
+    out.update(flax_kv.frame_keep([s.num_observed for s in samples], out["frame_mask"].shape[1]))
+    return out
 
   def _kv_for(self, samples: Sequence[Sample], kvs) -> tuple[list[SampleKV] | None, float]:
     if kvs == "vlm" or (kvs is None and self.needs_kv):
@@ -702,8 +751,13 @@ def depth_alignment_scale(depth: np.ndarray, pred_depth: np.ndarray, image_hw: t
 
 
 def load_vlm(path: str, cfg: IPerceiveConfig, settings: InferenceSettings, device: str = "cpu",
-             dtype: str = "fp32"):
-  """The VLM for on-the-fly KV, checked against the model (layers, KV heads, head size)."""
+             dtype: str = "fp32", backend: str | None = None):
+  """The VLM for on-the-fly KV, checked against the model (layers, KV heads, head size).
+
+  backend: "torch" (transformers, `hf_kv.VLM`), "flax" (`flax_kv.FlaxVLM`, run inside the jitted forward;
+  `device` does not apply) or None: the folder's default (`vlm_backend`)."""
+  if vlm_backend(path, backend) == "flax":
+    return load_flax_vlm(path, cfg, settings, dtype)
   from transformers.utils import logging as hf_logging
 
   from ipjax.vlm import hf_kv
@@ -722,3 +776,29 @@ def load_vlm(path: str, cfg: IPerceiveConfig, settings: InferenceSettings, devic
                             f"{vlm.head_dim}, but the model reads layers {list(cfg.vlm_layers)} with "
                             f"{cfg.vlm_kv_heads} heads of {cfg.vlm_head_dim}")
   return vlm
+
+
+def vlm_backend(path: str, requested: str | None = None) -> str:
+  """"flax" or "torch" for the VLM folder `path`: `requested` if it fits the folder, else the folder's default
+  (a converted VLM: flax; a Hugging Face folder: torch; `ipjax.vlm.flax_kv.resolve_backend`)."""
+  from ipjax.vlm import flax_kv
+  try:
+    return flax_kv.resolve_backend(path, requested)
+  except flax_kv.VLMError as e:
+    raise InputError("vlm", str(e)) from None
+
+
+def load_flax_vlm(path: str, cfg: IPerceiveConfig, settings: InferenceSettings, dtype: str = "fp32"):
+  """The Flax Qwen3-VL of a converted or Hugging Face folder (`flax_kv.load`, no torch), checked against the
+  model as `load_vlm` checks the torch one."""
+  from ipjax.vlm import flax_kv
+  try:
+    text = flax_kv.read_config(path).text
+    if max(cfg.vlm_layers) >= text.num_hidden_layers or \
+        (text.num_key_value_heads, text.head_dim) != (cfg.vlm_kv_heads, cfg.vlm_head_dim):
+      raise InputError("vlm", f"{path}: {text.num_hidden_layers} layers with {text.num_key_value_heads} KV "
+                              f"heads of {text.head_dim}, but the model reads layers {list(cfg.vlm_layers)} "
+                              f"with {cfg.vlm_kv_heads} heads of {cfg.vlm_head_dim}")
+    return flax_kv.load(path, cfg.vlm_layers, settings.vlm_max_tokens, settings.vlm_min_tokens, dtype)
+  except flax_kv.VLMError as e:
+    raise InputError("vlm", str(e)) from None

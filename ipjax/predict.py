@@ -7,7 +7,10 @@
 
 Images of any size (all one size), the start image first, then up to 5 context images. They are
 prepared by the loader's rule with the checkpoint's settings (`ipjax.inference`), the VLM's keys and
-values are computed on the fly from `--vlm` (a local Qwen3-VL folder), and one forward pass predicts
+values are computed on the fly from `--vlm` (a local Qwen3-VL folder, or one converted by
+`python -m convert.qwen3vl`; `--vlm-backend flax` runs the Flax VLM inside the jitted forward, without
+torch, the default for a converted folder; `torch` runs transformers, the default for a Hugging Face
+folder; `ipjax.vlm.flax_kv`), and one forward pass predicts
 the target camera. Printed and written (`--out`) as JSON: the target's 4x4 camera-to-world,
 quaternion (xyzw), translation and field of view in the start camera's frame (OpenCV axes); metric
 when `--start-depth` is given (a 16-bit PNG in millimetres, `--depth-scale` units per metre, or a
@@ -164,7 +167,12 @@ def build_parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(prog=f"python -m {PROG}", description=__doc__.split("\n\n")[0],
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--checkpoint", required=True, help="model checkpoint directory (WORKDIR/model of a run)")
-  p.add_argument("--vlm", default=None, help="local Qwen3-VL folder for the KV (models with fusion need it)")
+  p.add_argument("--vlm", default=None,
+                 help="Qwen3-VL for the KV (models with fusion need it): a local Hugging Face folder, or one "
+                      "converted by python -m convert.qwen3vl")
+  p.add_argument("--vlm-backend", default=None, choices=("flax", "torch"),
+                 help="flax: the Flax VLM inside the jitted forward, no torch; torch: transformers (default: "
+                      "flax for a converted --vlm, torch for a Hugging Face folder)")
   p.add_argument("--images", nargs="+", required=True, help="start image, then 0-5 context images")
   p.add_argument("--instruction", required=True)
   p.add_argument("--point", default=None, help="x,y: a start-image pixel that disambiguates the target")
@@ -181,9 +189,11 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--image-width", type=int, default=None, help="override the checkpoint's image width")
   p.add_argument("--vlm-max-tokens", type=int, default=None, help="override the VLM token budget per frame")
   p.add_argument("--vlm-min-tokens", type=int, default=None, help="override the VLM token floor per frame")
-  p.add_argument("--vlm-device", default="cpu", help="torch device of the VLM: cpu, cuda, cuda:N")
+  p.add_argument("--vlm-device", default="cpu",
+                 help="torch device of the VLM: cpu, cuda, cuda:N (torch backend)")
   p.add_argument("--vlm-dtype", default="fp32", choices=("fp32", "bf16"))
-  p.add_argument("--threads", type=int, default=0, help="torch CPU threads for the VLM (0: torch's default)")
+  p.add_argument("--threads", type=int, default=0,
+                 help="torch CPU threads for the VLM (0: torch's default; torch backend)")
   return p
 
 
@@ -219,6 +229,19 @@ def check_checkpoint(path: str) -> None:
     raise UsageError(f"--checkpoint {path}: no such directory")
   if not os.path.isfile(os.path.join(path, CONFIG_FILE)):
     raise UsageError(f"--checkpoint {path}: not a model checkpoint (no {CONFIG_FILE})")
+
+
+def check_vlm_backend(a: argparse.Namespace, resolve) -> str | None:
+  """The VLM backend of the command line ("flax", "torch", None without --vlm); resolve is
+  `ipjax.inference.vlm_backend` (the folder's kind decides the default). Shared by ipjax.evaluate and
+  ipjax.closed_loop."""
+  if a.vlm_backend and not a.vlm:
+    raise UsageError(f"--vlm-backend {a.vlm_backend} needs --vlm")
+  backend = resolve(a.vlm, a.vlm_backend) if a.vlm else None
+  if backend == "flax" and getattr(a, "vlm_device", "cpu") != "cpu":
+    raise UsageError(f"--vlm-device {a.vlm_device} is the torch backend's; the Flax VLM runs inside the "
+                     "jitted forward, on JAX's device")
+  return backend
 
 
 def settings_for(a: argparse.Namespace):
@@ -294,13 +317,14 @@ class Phase:
 def main(argv=None) -> int:
   a = build_parser().parse_args(argv)
   t_start = time.perf_counter()
-  from ipjax.inference import CheckpointError, InputError, Predictor, load_model, load_vlm
+  from ipjax.inference import CheckpointError, InputError, Predictor, load_model, load_vlm, vlm_backend
   try:
     req = gather_request(a)
     check_checkpoint(a.checkpoint)
     if a.refine and a.start_depth is None:
       raise UsageError("--refine needs --start-depth (the refinement keeps distances in metres)")
-    if a.threads:
+    backend = check_vlm_backend(a, vlm_backend)
+    if a.threads and backend != "flax":
       import torch
       torch.set_num_threads(a.threads)
     settings = settings_for(a)
@@ -314,8 +338,9 @@ def main(argv=None) -> int:
                        f"{list(cfg.fusion_layers)}")
     vlm = None
     if a.vlm:
-      with Phase(f"loading the VLM from {a.vlm} on {a.vlm_device} ({a.vlm_dtype})"):
-        vlm = load_vlm(a.vlm, cfg, settings, a.vlm_device, a.vlm_dtype)
+      where = "the Flax VLM" if backend == "flax" else f"the VLM (torch) on {a.vlm_device}"
+      with Phase(f"loading {where} from {a.vlm} ({a.vlm_dtype})"):
+        vlm = load_vlm(a.vlm, cfg, settings, a.vlm_device, a.vlm_dtype, backend=backend)
     predictor = Predictor(model, cfg, settings, vlm, log=say)
     refine = None
     if a.refine:
@@ -333,6 +358,7 @@ def main(argv=None) -> int:
   result = {"instruction": a.instruction, "images": list(a.images),
             "point": list(req.point) if req.point else None,
             "checkpoint": a.checkpoint, "settings": {**settings.to_json(), "source": settings.source},
+            "vlm_backend": backend,
             **pred.to_json()}
   text = compact_json(result)
   print(text)

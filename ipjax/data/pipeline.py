@@ -426,16 +426,23 @@ def _vlm_inputs(sample: Sample, cfg: DataConfig) -> dict[str, np.ndarray]:
     raise SampleError(sample.sample_id, "images", f"VLM inputs: {e}") from None
 
 
-def _subsample_frames(sample: Sample, kv: SampleKV | None, max_observed: int, rng: np.random.Generator | None
-                      ) -> tuple[Sample, SampleKV | None]:
-  """Keeps the start frame, max_observed - 1 of the context frames (in order) and the target."""
-  n_ctx = sample.num_context
+def kept_observed(num_observed: int, max_observed: int, rng: np.random.Generator | None) -> np.ndarray:
+  """int [<= max_observed]: the observed frames `_subsample_frames` keeps, the start frame and
+  max_observed - 1 of the context frames in order (random ones with an rng, evenly spaced without).
+  Inference with the Flax VLM picks the same frames' KV out of the VLM's output over all observed frames."""
+  n_ctx = num_observed - 1
   keep = max_observed - 1
   if rng is not None:
     ctx = np.sort(rng.choice(n_ctx, size=keep, replace=False)) + 1
   else:
     ctx = np.unique(np.round(np.linspace(1, n_ctx, keep)).astype(int)) if keep else np.zeros(0, int)
-  obs = np.concatenate([[0], ctx]).astype(int)
+  return np.concatenate([[0], ctx]).astype(int)
+
+
+def _subsample_frames(sample: Sample, kv: SampleKV | None, max_observed: int, rng: np.random.Generator | None
+                      ) -> tuple[Sample, SampleKV | None]:
+  """Keeps the start frame, max_observed - 1 of the context frames (in order) and the target."""
+  obs = kept_observed(sample.num_observed, max_observed, rng)
   frames = np.concatenate([obs, [sample.num_frames - 1]])
   pick = lambda a: None if a is None else a[frames]  # noqa: E731
   sample = dataclasses.replace(sample, images=sample.images[frames], cam_to_world=sample.cam_to_world[frames],

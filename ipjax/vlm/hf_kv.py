@@ -40,15 +40,13 @@ from transformers.models.qwen3_vl.processing_qwen3_vl import Qwen3VLProcessor
 
 from ipjax.vlm.image_policy import VLMImagePolicy
 
+# The prompt, special ids, image policy and token layout are torch-free (the Flax path uses them too);
+# they are re-exported here, where the precompute job and its callers have always found them.
+from ipjax.vlm.prompt import (PROMPT_ORDERS, USER_HEADER, PolicyMismatch, SpecialIds,  # noqa: F401
+                              TokenLayout, VLMError, build_prompt, check_instruction, check_order,
+                              locate_tokens, policy_for, special_ids)
+
 DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32}
-
-
-class VLMError(ValueError):
-  """A VLM folder or an input that cannot be used; the message names what and why."""
-
-
-class PolicyMismatch(VLMError):
-  """The processor produced a token grid other than the image policy's (a setup problem, not a sample's)."""
 
 
 class NoVideoQwen3VLProcessor(Qwen3VLProcessor):
@@ -62,19 +60,6 @@ class NoVideoQwen3VLProcessor(Qwen3VLProcessor):
     if argument_name == "video_processor" and argument is None:
       return None
     return super().check_argument_for_proper_class(argument_name, argument)
-
-
-PROMPT_ORDERS = ("frames_first", "instruction_first")  # module docstring; frames_first is the paper's
-USER_HEADER = "<|im_start|>user\n"
-
-
-@dataclasses.dataclass(frozen=True)
-class SpecialIds:
-  image_pad: int
-  vision_start: int
-  vision_end: int
-  im_end: int
-  header_len: int = 3  # tokens of USER_HEADER (where an instruction_first instruction starts)
 
 
 @dataclasses.dataclass
@@ -122,24 +107,6 @@ def load_processor(path: str) -> NoVideoQwen3VLProcessor:
   return NoVideoQwen3VLProcessor(image_processor, tokenizer, None)
 
 
-def special_ids(processor) -> SpecialIds:
-  tok = processor.tokenizer
-  ids = SpecialIds(image_pad=int(processor.image_token_id), vision_start=int(processor.vision_start_token_id),
-                   vision_end=int(processor.vision_end_token_id),
-                   im_end=int(tok.convert_tokens_to_ids("<|im_end|>")),
-                   header_len=len(tok(USER_HEADER, add_special_tokens=False)["input_ids"]))
-  if ids.im_end == tok.unk_token_id:
-    raise VLMError("the tokenizer has no <|im_end|> token; is this a Qwen3-VL folder?")
-  return ids
-
-
-def policy_for(processor, max_tokens: int = 256, min_tokens: int = 64) -> VLMImagePolicy:
-  """The image policy with the processor's own pixels-per-token (patch_size x merge_size)."""
-  ip = processor.image_processor
-  factor = int(ip.patch_size * ip.merge_size)
-  return VLMImagePolicy(max_tokens=max_tokens, min_tokens=min_tokens, factor=factor)
-
-
 def load_vlm(path: str, device: str = "cpu", dtype: str = "bf16", max_tokens: int = 256,
              min_tokens: int = 64) -> VLM:
   """Loads a local Qwen3-VL folder (no download) for KV extraction.
@@ -165,32 +132,6 @@ def load_vlm(path: str, device: str = "cpu", dtype: str = "bf16", max_tokens: in
              device=torch.device(device), dtype=DTYPES[dtype])
 
 
-def check_order(order: str) -> str:
-  if order not in PROMPT_ORDERS:
-    raise VLMError(f"prompt order {order!r}: use one of {list(PROMPT_ORDERS)}")
-  return order
-
-
-def build_prompt(processor, num_frames: int, instruction: str, order: str = "frames_first") -> str:
-  """One user turn: every frame's image placeholder in order, then the instruction, or the instruction
-  first with order="instruction_first" (module docstring)."""
-  frames = (processor.vision_start_token + processor.image_token + processor.vision_end_token) * num_frames
-  body = f"{instruction}{frames}" if check_order(order) == "instruction_first" else f"{frames}{instruction}"
-  return f"{USER_HEADER}{body}<|im_end|>\n"
-
-
-def check_instruction(processor, instruction: str) -> str | None:
-  """Why an instruction string cannot go into the prompt, or None if it can."""
-  if not isinstance(instruction, str) or not instruction.strip():
-    return "empty instruction"
-  specials = [processor.image_token, processor.vision_start_token, processor.vision_end_token, "<|im_start|>",
-              "<|im_end|>", *processor.tokenizer.all_special_tokens]
-  for tok in specials:
-    if tok and tok in instruction:
-      return f"instruction contains the special token {tok}"
-  return None
-
-
 def prepare_inputs(vlm: VLM, items: Sequence[tuple[np.ndarray, str]], order: str = "frames_first"):
   """Processor outputs for a batch of (frames uint8 [F, H, W, 3], instruction) pairs, padded on the right;
   `order` of the prompt (module docstring).
@@ -204,55 +145,6 @@ def prepare_inputs(vlm: VLM, items: Sequence[tuple[np.ndarray, str]], order: str
     images.extend(np.ascontiguousarray(f) for f in frames)
   return vlm.processor(text=texts, images=images, padding=True, padding_side="right", return_tensors="pt",
                        size=vlm.policy.processor_size(), input_data_format="channels_last")
-
-
-@dataclasses.dataclass
-class TokenLayout:
-  """Where one sample's frames and instruction sit in its token sequence."""
-
-  frame_start: np.ndarray  # int64 [F]: index of each frame's first image token
-  grid: np.ndarray  # int32 [F, 2]: (h, w) LLM-token grid of each frame, row-major in the sequence
-  text: tuple[int, int]  # [start, end) of the instruction tokens
-
-  def image_index(self) -> np.ndarray:
-    """int64 [F, T] token indices of each frame (all frames of a sample share one grid, so one T)."""
-    t = self.grid[:, 0] * self.grid[:, 1]
-    if np.any(t != t[0]):
-      raise VLMError(f"frames of one sample have different token grids {self.grid.tolist()}")
-    return self.frame_start[:, None] + np.arange(t[0])[None, :]
-
-
-def locate_tokens(input_ids: np.ndarray, grid_thw: np.ndarray, ids: SpecialIds, merge: int) -> TokenLayout:
-  """Finds the frames and the instruction in one unpadded token sequence, of either prompt order.
-
-  input_ids: int [S]. grid_thw: int [F, 3] the processor's `image_grid_thw` rows (1, 2h, 2w) for this sample.
-  Checks the layout fully (every frame is <|vision_start|>, h * w image tokens, <|vision_end|>). Nothing
-  between the last <|vision_end|> and <|im_end|> means the instruction came first, after the turn header.
-  """
-  input_ids = np.asarray(input_ids)
-  starts = np.flatnonzero(input_ids == ids.vision_start)
-  ends = np.flatnonzero(input_ids == ids.vision_end)
-  n = len(grid_thw)
-  if len(starts) != n or len(ends) != n:
-    raise VLMError(f"{n} images but {len(starts)} <|vision_start|> and {len(ends)} <|vision_end|> tokens")
-  grid = np.zeros((n, 2), np.int32)
-  for i in range(n):
-    t, gh, gw = (int(x) for x in grid_thw[i])
-    if t != 1 or gh % merge or gw % merge:
-      raise VLMError(f"image {i}: unexpected image_grid_thw {[t, gh, gw]}")
-    grid[i] = gh // merge, gw // merge
-    s, count = starts[i] + 1, (gh // merge) * (gw // merge)
-    if ends[i] != s + count or not np.all(input_ids[s:s + count] == ids.image_pad):
-      raise VLMError(f"image {i}: expected {count} image tokens between vision start/end")
-  text_start = int(ends[-1]) + 1
-  after = np.flatnonzero(input_ids[text_start:] == ids.im_end)
-  if len(after) == 0:
-    raise VLMError("no <|im_end|> after the last image")
-  if after[0] > 0:
-    return TokenLayout(frame_start=starts + 1, grid=grid, text=(text_start, text_start + int(after[0])))
-  if starts[0] <= ids.header_len:
-    raise VLMError("no instruction tokens between the last image and <|im_end|>, nor before the first image")
-  return TokenLayout(frame_start=starts + 1, grid=grid, text=(ids.header_len, int(starts[0])))
 
 
 class _StopForward(Exception):

@@ -76,6 +76,16 @@ class _Processing:
   ids: object
   cfg: object  # ipjax.vlm.qwen3vl.Qwen3VLConfig
 
+  def prepare(self, items, order: str) -> dict:
+    """Processor outputs (input_ids, attention_mask, pixel_values, image_grid_thw) for (frames, instruction)
+    pairs: transformers' processor through the precompute job's `hf_kv.prepare_inputs`, or the torch-free
+    `ipjax.vlm.processor.Processor` (the Flax inference path), which gives the same arrays."""
+    from ipjax.vlm.processor import Processor
+    if isinstance(self.processor, Processor):
+      return self.processor.prepare_inputs(items, self.policy, order)
+    from ipjax.vlm import hf_kv
+    return hf_kv.prepare_inputs(self, items, order)
+
 
 @functools.lru_cache(maxsize=4)
 def processing(path: str, max_tokens: int, min_tokens: int) -> _Processing:
@@ -93,28 +103,31 @@ def check_instruction(spec: VLMInputSpec, instruction: str) -> str | None:
   return hf_kv.check_instruction(proc.processor, instruction)
 
 
-def sample_inputs(frames: np.ndarray, instruction: str, spec: VLMInputSpec) -> dict[str, np.ndarray]:
+def sample_inputs(frames: np.ndarray, instruction: str, spec: VLMInputSpec,
+                  proc: _Processing | None = None) -> dict[str, np.ndarray]:
   """One sample's padded VLM inputs (module docstring). frames: uint8 [F, H, W, 3], F <= S.
 
+  proc: the processing to use; None: `processing(spec.path, ...)`, transformers' processor (the Flax
+  inference path passes the torch-free one, `ipjax.vlm.flax_kv`).
   Raises ValueError naming the size that does not fit (the loader turns it into a SampleError), and
   `hf_kv.PolicyMismatch` when the processor disagrees with the image policy (a setup error).
   """
-  from ipjax.vlm import hf_kv
   from ipjax.vlm import qwen3vl as q
-  proc = processing(spec.path, spec.max_tokens, spec.min_tokens)
+  from ipjax.vlm.prompt import PolicyMismatch
+  proc = proc or processing(spec.path, spec.max_tokens, spec.min_tokens)
   vc = proc.cfg.vision
   S, Ti, Tt, L = spec.max_frames, spec.max_image_tokens, spec.max_text_tokens, spec.seq_len
   P = Ti * vc.merge_unit
   n = len(frames)
   if not 1 <= n <= S:
     raise ValueError(f"{n} observed frames for {S} VLM frame slots")
-  inputs = hf_kv.prepare_inputs(proc, [(frames, instruction)], spec.prompt_order)  # the precompute job's call
+  inputs = proc.prepare([(frames, instruction)], spec.prompt_order)  # the precompute job's call
   grid_thw = q._np(inputs["image_grid_thw"])
   batch = q.prepare_batch(inputs, proc.cfg, max_patches=int(max(P, grid_thw.prod(-1).max())))
   layout = q.token_layouts(batch, grid_thw, proc.ids, vc.spatial_merge_size)[0]
   want = proc.policy.grid(*frames.shape[1:3])
   if np.any(layout.grid != np.asarray(want)):
-    raise hf_kv.PolicyMismatch(f"the processor gave token grids {layout.grid.tolist()} for {frames.shape[1]}x"
+    raise PolicyMismatch(f"the processor gave token grids {layout.grid.tolist()} for {frames.shape[1]}x"
                                f"{frames.shape[2]} frames, the image policy {list(want)}")
   seq = int(batch["attention_mask"].sum())
   t_img = int(want[0] * want[1])

@@ -783,7 +783,7 @@ def prepare_batch(processed: Mapping, cfg: Qwen3VLConfig,
 def token_layouts(batch: Mapping, grid_thw, ids, merge: int) -> list:
   """The precompute job's `hf_kv.TokenLayout` of every batch row (frames' starts and grids, the
   instruction span), found by its own `locate_tokens`. ids: `hf_kv.SpecialIds`."""
-  from ipjax.vlm import hf_kv  # the layout code lives with the precompute job (torch imported lazily)
+  from ipjax.vlm.prompt import locate_tokens  # the precompute job's layout code (torch-free)
 
   input_ids, mask = _np(batch["input_ids"]), _np(batch["attention_mask"]).astype(bool)
   grid = _np(grid_thw).reshape(-1, 3)
@@ -791,7 +791,7 @@ def token_layouts(batch: Mapping, grid_thw, ids, merge: int) -> list:
   for b in range(input_ids.shape[0]):
     row = input_ids[b][mask[b]]
     n = int((row == ids.vision_start).sum())
-    out.append(hf_kv.locate_tokens(row, grid[offset:offset + n], ids, merge))
+    out.append(locate_tokens(row, grid[offset:offset + n], ids, merge))
     offset += n
   return out
 
