@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import ml_collections
 
+from ipjax.grids import MAX_TEXT_TOKENS, VLM_MAX_TOKENS, VLM_MIN_TOKENS
+from ipjax.model.config import FUSED_VLM_LAYERS
+
 # Trainability rules: ordered (regex on the dotted parameter path, label); the first match wins.
 # "frozen" parameters get no gradient and no optimizer state (ipjax/optim.py).
 TRAIN_ALL = [(".*", "train")]
@@ -32,15 +35,15 @@ def base_config() -> ml_collections.ConfigDict:
   c.data = ml_collections.ConfigDict(dict(
       sources=[],                # [{"path": records dir, "weight": w, "kv": KV dir}, ...]
       batch_size=8, max_frames=6, image_width=518, patch_size=14, num_workers=4,
-      load_kv=True, max_image_tokens=256, max_text_tokens=64, on_error="skip",
+      load_kv=True, max_image_tokens=VLM_MAX_TOKENS, max_text_tokens=MAX_TEXT_TOKENS, on_error="skip",
   ))
   c.eval_data = ml_collections.ConfigDict(dict(split="val", batches=8))  # batches=0: no evaluation
   # Built-in dataset: generate synthetic scenes and their KV (with the VLM below) when missing.
   c.synthetic = ml_collections.ConfigDict(dict(generate=False, dir="", scenes=0, samples_per_scene=8,
                                                width=128, height=96, workers=2))
   c.vlm = ml_collections.ConfigDict(dict(
-      path="", tiny_if_missing=False, layers=(8, 15, 23, 35), threads=1,
-      max_tokens=256, min_tokens=64,  # image policy (ipjax/vlm/image_policy.py)
+      path="", tiny_if_missing=False, layers=FUSED_VLM_LAYERS, threads=1,
+      max_tokens=VLM_MAX_TOKENS, min_tokens=VLM_MIN_TOKENS,  # image policy (ipjax/grids.py)
       # The prompt (ipjax/vlm/hf_kv.py): "frames_first" (the paper's) or "instruction_first" (the frames' KV
       # then depends on the words); the KV precompute, the VLM in the loop and inference all use it.
       prompt_order="frames_first",

@@ -1,5 +1,8 @@
 """PyTorch reference of the full I-Perceive model (the Flax `ipjax.model.iperceive.IPerceive`).
 
+Over 500 lines on purpose: one file per reference model, so the parity tests compare against one
+readable PyTorch program.
+
 Built on the VGGT reference (`convert/torch_vggt.py`): the aggregator, camera head and DPT heads are
 VGGT's modules with VGGT's key names, and the new parts carry the Flax model's names:
 
@@ -18,12 +21,8 @@ Inputs (torch tensors; the layout is torch's, channels first, which is the one d
 Flax model's inputs):
   images      [B, S, 3, H, W] float RGB in [0, 1], the observed frames (start first, then context)
   frame_mask  [B, S] bool, True for real frames (frame 0 is always real); None = all real
-  kv          None (the geometric pathway alone) or a dict with the Flax model's keys and shapes:
-    image_k, image_v  [B, L, S, T_img, kv_heads, head_dim]   L = len(vlm_layers), in their order
-    image_valid       [B, S, T_img] bool
-    image_grid        [B, S, 2] int (VLM token grid h, w)  or  image_pos [B, S, T_img, 2] (patch-grid frame)
-    text_k, text_v    [B, L, T_txt, kv_heads, head_dim]
-    text_valid        [B, T_txt] bool
+  kv          None (the geometric pathway alone) or a dict with the Flax model's keys and shapes
+              (kv_image_k ... kv_text_mask, `ipjax.model.inputs.KV_KEYS`; listed in ipjax/model/iperceive.py)
 Outputs: the Flax model's dict over the S + 1 frames (target last): pose_enc [B, S+1, 9], pose_enc_list,
 target_pose_enc [B, 9], depth [B, S+1, H, W, 1], depth_conf, world_points [B, S+1, H, W, 3],
 world_points_conf, grounding {heatmap [B, S+1, h, w], visibility [B, S+1], point [B, S+1, 2]},
@@ -100,12 +99,12 @@ def patch_to_cell(h: int, w: int, pool: int) -> torch.Tensor:
 
 
 def vlm_token_positions(grid: torch.Tensor, geo_hw: tuple[int, int], t_max: int) -> torch.Tensor:
-  """VLM image tokens in the patch-grid frame (the mapping of ipjax/vlm/image_policy.py, no crop).
+  """VLM image tokens in the patch-grid frame (the mapping of ipjax/grids.py, no crop).
 
   grid [..., 2] int: each frame's VLM token grid (h, w). Token t sits at (r, c) = (t // w, t % w); its
   centre ((r + 0.5) / h, (c + 0.5) / w) in normalised image coordinates maps to patch coordinates
   (y * Hp - 0.5, x * Wp - 0.5). Returns [..., t_max, 2] float32; slots past h*w hold 0 (they are masked
-  by image_valid anyway).
+  by kv_image_mask anyway).
   """
   grid = grid.long()
   hv = grid[..., 0:1].clamp(min=1)
@@ -435,15 +434,15 @@ class IPerceiveReference(VGGTReference):
     cfg, g = self.model_cfg, self.cfg
     ns = math.prod(semantic_grid(h, w, cfg.semantic_pool))
     s0, s1 = g.patch_start_idx, g.patch_start_idx + ns
-    B, _, _, T_img, kvh, hd = kv["image_k"].shape
-    T_txt = kv["text_k"].shape[2]
+    B, _, _, T_img, kvh, hd = kv["kv_image_k"].shape
+    T_txt = kv["kv_text_k"].shape[2]
     q_pos = semantic_cell_centres(h, w, cfg.semantic_pool)  # [ns, 2], no +1: keys use the same frame
-    if "image_pos" in kv:
-      img_pos = kv["image_pos"].float()
+    if "kv_image_pos" in kv:
+      img_pos = kv["kv_image_pos"].float()
     else:
-      img_pos = vlm_token_positions(kv["image_grid"], (h, w), T_img)
+      img_pos = vlm_token_positions(kv["kv_image_grid"], (h, w), T_img)
     img_pos = img_pos.reshape(B * S, T_img, 2)
-    img_valid = kv["image_valid"].bool().reshape(B * S, T_img)
+    img_valid = kv["kv_image_mask"].bool().reshape(B * S, T_img)
     txt_pos = torch.arange(T_txt, dtype=torch.float32).expand(B, T_txt)
     slot = {layer: j for j, layer in enumerate(cfg.fusion_layers)}
 
@@ -452,14 +451,14 @@ class IPerceiveReference(VGGTReference):
         return x
       j = slot[i]
       fuse = self.fusion[j]
-      image_k = kv["image_k"][:, j].reshape(B * S, T_img, kvh, hd)
-      image_v = kv["image_v"][:, j].reshape(B * S, T_img, kvh, hd)
+      image_k = kv["kv_image_k"][:, j].reshape(B * S, T_img, kvh, hd)
+      image_v = kv["kv_image_v"][:, j].reshape(B * S, T_img, kvh, hd)
       obs = fuse(x[:, :S, s0:s1].reshape(B * S, ns, -1), image_k, image_v, img_valid, q_pos, img_pos)
       if cfg.observed_read_text:  # then the instruction, as the target reads it, once per observed frame
         per_frame = lambda t: t.repeat_interleave(S, dim=0)  # [B, ...] -> [B*S, ...], sample-major
-        obs = fuse(obs, per_frame(kv["text_k"][:, j]), per_frame(kv["text_v"][:, j]),
-                   per_frame(kv["text_valid"].bool()), None, per_frame(txt_pos))
-      tgt = fuse(x[:, S, s0:s1], kv["text_k"][:, j], kv["text_v"][:, j], kv["text_valid"].bool(), None,
+        obs = fuse(obs, per_frame(kv["kv_text_k"][:, j]), per_frame(kv["kv_text_v"][:, j]),
+                   per_frame(kv["kv_text_mask"].bool()), None, per_frame(txt_pos))
+      tgt = fuse(x[:, S, s0:s1], kv["kv_text_k"][:, j], kv["kv_text_v"][:, j], kv["kv_text_mask"].bool(), None,
                  txt_pos)
       obs = obs.reshape(B, S, ns, -1)
       semantic = torch.cat([obs, tgt[:, None]], dim=1)

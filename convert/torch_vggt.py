@@ -1,5 +1,8 @@
 """PyTorch reference of the VGGT geometric network: aggregator, camera head, DPT depth and point heads.
 
+Over 500 lines on purpose: one file per reference model (VGGT's aggregator, heads and layers), so the
+parity tests compare against one readable PyTorch program.
+
 Our own code, written to VGGT's released numerics (upstream facebookresearch/vggt
 main) and VGGT's exact state_dict key names and shapes, so that
 

@@ -13,7 +13,7 @@ observed slots masked out of attention and losses). Losses are VGGT's (`ipjax.lo
 depth, points; points unprojected from depth), the optimizer is the trainer's (`ipjax.optim`).
 
 OUT gets:
-  model.safetensors      VGGT's state_dict (VGGT's key names, `convert.vggt.export_vggt`)
+  model.safetensors      VGGT's state_dict (VGGT's key names, `ipjax.weights.vggt.export_vggt`)
   geometry_config.json   its GeometryConfig (what `python -m convert.vggt --config FILE` reads)
   orbax/                 the converted Orbax parameters (what `init.vggt_checkpoint` takes)
   metrics.jsonl          train losses (JSON lines)
@@ -176,10 +176,9 @@ def evaluate(eval_step, params, section, data_dir: str) -> dict:
 def write_vggt_checkpoint(params: dict, cfg: GeometryConfig, out_dir: str) -> str:
   """VGGT's state_dict as `out_dir/model.safetensors` (VGGT's key names) and the GeometryConfig beside
   it; returns the safetensors path."""
-  # convert/ sits above ipjax: imported here, in the orchestration, not at module level.
   from safetensors.numpy import save_file
 
-  from convert.vggt import export_vggt
+  from ipjax.weights.vggt import export_vggt
   state_dict = export_vggt({undotted(k): np.asarray(v) for k, v in params.items()}, cfg)
   path = os.path.join(out_dir, SAFETENSORS)
   save_file({k: np.ascontiguousarray(v, np.float32) for k, v in state_dict.items()}, path)
@@ -188,14 +187,14 @@ def write_vggt_checkpoint(params: dict, cfg: GeometryConfig, out_dir: str) -> st
   return path
 
 
-def convert_to_orbax(out_dir: str) -> str:
-  """`python -m convert.vggt OUT/model.safetensors OUT/orbax --config OUT/geometry_config.json`."""
-  from convert import vggt as convert_vggt  # convert/ sits above ipjax (lazy import, see above)
+def convert_to_orbax(out_dir: str, cfg: GeometryConfig) -> str:
+  """OUT/model.safetensors -> OUT/orbax, the user's path (`python -m convert.vggt` runs the same function)."""
+  from ipjax.weights.vggt import convert_file
   orbax_dir = os.path.join(out_dir, ORBAX)
-  rc = convert_vggt.main([os.path.join(out_dir, SAFETENSORS), orbax_dir,
-                          "--config", os.path.join(out_dir, CONFIG_JSON)])
-  if rc:
-    raise StandinError(f"converting {out_dir}/{SAFETENSORS} failed (exit {rc})")
+  try:
+    convert_file(os.path.join(out_dir, SAFETENSORS), orbax_dir, cfg, os.path.join(out_dir, CONFIG_JSON))
+  except (ValueError, OSError) as e:
+    raise StandinError(f"converting {out_dir}/{SAFETENSORS} failed: {e}") from e
   return orbax_dir
 
 
@@ -270,7 +269,7 @@ def build(section, data_dir: str, out_dir: str) -> tuple[dict, dict]:
   trained = evaluate(eval_step, params, section, data_dir)
   eval_s += time.perf_counter() - t0
   write_vggt_checkpoint(params, cfg, out_dir)
-  convert_to_orbax(out_dir)
+  convert_to_orbax(out_dir, cfg)
   identity = {k.removeprefix("identity_"): v for k, v in trained.items() if k.startswith("identity_")}
   strip = lambda d: {k: v for k, v in d.items() if not k.startswith("identity_")}
   report = {

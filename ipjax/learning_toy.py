@@ -102,7 +102,7 @@ def make_batch(cfg: ToyConfig, vlm: ToyVLM, rng: np.random.Generator, n: int, sh
   visible = np.zeros((n, 2), bool)
   ext = np.tile(np.eye(4)[:3], (n, 2, 1, 1))
   dirs = np.zeros((n, 2, 3))  # [named, other]
-  kv = {name: [] for name in ("image_k", "image_v", "text_k", "text_v")}
+  kv = {name: [] for name in ("kv_image_k", "kv_image_v", "kv_text_k", "kv_text_v")}
   names = list(COLOURS)
   for i in range(n):
     img = np.broadcast_to(np.asarray(GREY, np.float32), (hh, ww, 3)).copy()
@@ -121,14 +121,14 @@ def make_batch(cfg: ToyConfig, vlm: ToyVLM, rng: np.random.Generator, n: int, sh
     ext[i, 1] = _look_pose(dirs[i, 0])
     ik, iv = vlm.image_kv(img, cfg.vlm_grid)
     tk, tv = vlm.text_kv(names[b if shuffle_words and rng.random() < 0.5 else a])
-    kv["image_k"].append(ik[:, None])
-    kv["image_v"].append(iv[:, None])
-    kv["text_k"].append(tk)
-    kv["text_v"].append(tv)
+    kv["kv_image_k"].append(ik[:, None])
+    kv["kv_image_v"].append(iv[:, None])
+    kv["kv_text_k"].append(tk)
+    kv["kv_text_v"].append(tv)
   kv = {name: np.stack(v).astype(np.float32) for name, v in kv.items()}
   t_img = cfg.vlm_grid[0] * cfg.vlm_grid[1]
-  kv.update(image_valid=np.ones((n, 1, t_img), bool), text_valid=np.ones((n, cfg.text_tokens), bool),
-            image_grid=np.tile(np.asarray(cfg.vlm_grid, np.int32), (n, 1, 1)))
+  kv.update(kv_image_mask=np.ones((n, 1, t_img), bool), kv_text_mask=np.ones((n, cfg.text_tokens), bool),
+            kv_image_grid=np.tile(np.asarray(cfg.vlm_grid, np.int32), (n, 1, 1)))
   intr = np.tile(k, (n, 2, 1, 1)).astype(np.float32)
   depth = np.ones((n, 2, hh, ww), np.float32)
   depth_mask = np.zeros((n, 2, hh, ww), bool)

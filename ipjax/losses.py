@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from ipjax import geometry
+from ipjax.grids import patch_centres
 
 Array = jax.Array
 
@@ -212,8 +213,7 @@ def gaussian_heatmap(point_xy: Array, h: int, w: int, patch: int, sigma: float) 
   """Normalised Gaussian `[..., h, w]` on the patch grid around `point_xy [..., 2]` in [0, 1] coords."""
   px = point_xy[..., 0, None, None] * (w * patch)
   py = point_xy[..., 1, None, None] * (h * patch)
-  xs = (jnp.arange(w, dtype=jnp.float32) + 0.5) * patch
-  ys = (jnp.arange(h, dtype=jnp.float32) + 0.5) * patch
+  xs, ys = patch_centres(w, patch), patch_centres(h, patch)
   d2 = ((xs[None, :] - px) ** 2 + (ys[:, None] - py) ** 2) / (sigma * patch) ** 2
   g = jnp.exp(-0.5 * d2)
   return g / jnp.maximum(g.sum((-2, -1), keepdims=True), 1e-12)

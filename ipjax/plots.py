@@ -62,10 +62,11 @@ def topdown(ax, cameras: Sequence[tuple[np.ndarray, float | None, str, str | Non
 
 
 def room_outline(ax, size: Sequence[float], boxes: Sequence[tuple[np.ndarray, np.ndarray]] = (),
-                 highlight: int | None = None) -> None:
-  """The room rectangle [0, sx] x [0, sy] and furniture footprints (world x-y; boxes as (lo, hi) bounds)."""
+                 highlight: int | None = None, origin: Sequence[float] = (0.0, 0.0)) -> None:
+  """The room rectangle origin + [0, sx] x [0, sy] and furniture footprints (world x-y; boxes as (lo, hi)
+  bounds)."""
   import matplotlib.patches as patches
-  ax.add_patch(patches.Rectangle((0, 0), size[0], size[1], fill=False, color="k", lw=1))
+  ax.add_patch(patches.Rectangle((origin[0], origin[1]), size[0], size[1], fill=False, color="k", lw=1))
   for k, (lo, hi) in enumerate(boxes):
     ax.add_patch(patches.Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], fill=True,
                                    color="tab:orange" if k == highlight else "0.8", alpha=0.6, lw=0))

@@ -1,5 +1,8 @@
 """Offline Qwen3-VL keys and values for pre-training (paper eq. 1), written beside the samples.
 
+Over 500 lines on purpose: the whole offline job (sharding over hosts and workers, resume, batching,
+bad-sample handling, manifests), which must stay consistent with itself across restarts.
+
   python -m ipjax.precompute --vlm PATH --data DIR --out KV_DIR [--layers 8,15,23,35] [--split train]
       [--device cpu|cuda|cuda:N] [--dtype fp32|bf16 (default: fp32 on CPU, bf16 on CUDA)]
       [--kv-dtype bf16|fp8 (storage; default bf16)]
@@ -10,7 +13,7 @@
 For every sample of the chosen splits: the observed frames (start, context; never the target) and the
 instruction JSON go through the VLM as one prompt (ipjax.vlm.hf_kv); keys after `k_norm` (before
 M-RoPE) and values after `v_proj` of the chosen decoder layers are sliced per frame (each frame's
-h x w token grid, row-major, from the image policy in ipjax.vlm.image_policy) and for the instruction
+h x w token grid, row-major, from the image policy in ipjax.grids) and for the instruction
 tokens, and written to KV_DIR (ipjax.data.kv_store), keyed by sample id: as bf16, or with --kv-dtype fp8 as
 float8 e4m3 with one scale per [layer, token, head] vector (about half the bytes; read back as bf16).
 
@@ -40,7 +43,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-DEFAULT_LAYERS = (8, 15, 23, 35)
+from ipjax.grids import VLM_MAX_TOKENS, VLM_MIN_TOKENS
+from ipjax.model.config import FUSED_VLM_LAYERS
+
 PROMPT_VERSION = "qwen3vl-user-turn-frames-then-instruction-v1"
 PROMPT_VERSIONS = {"frames_first": PROMPT_VERSION,
                    "instruction_first": "qwen3vl-user-turn-instruction-then-frames-v1"}  # hf_kv.PROMPT_ORDERS
@@ -270,7 +275,6 @@ def _prepare(vlm, batch: list[Item], order: str):
 
 def _extract(vlm, batch: list[Item], layers, report, order: str, inputs=None) -> list[tuple[Item, object]]:
   """KV for a batch; a failing batch is retried sample by sample so only the bad sample is dropped."""
-  from ipjax.data import kv_store
   from ipjax.vlm import hf_kv
   try:
     if inputs is None and len(batch) > 1:
@@ -290,8 +294,7 @@ def _extract(vlm, batch: list[Item], layers, report, order: str, inputs=None) ->
     if bad:
       report(it.sample_id, f"non-finite values in {', '.join(bad)}")
       continue
-    good.append((it, kv_store.SampleKV(layers=o.layers, image_k=o.image_k, image_v=o.image_v,
-                                       image_grid=o.image_grid, text_k=o.text_k, text_v=o.text_v)))
+    good.append((it, o))
   return good
 
 
@@ -303,6 +306,10 @@ def run(args: argparse.Namespace, log=print) -> Summary:
   from ipjax.data import kv_store, records
   from ipjax.data.schema import SampleError
   from ipjax.vlm import hf_kv
+
+  from transformers.utils import logging as hf_logging
+  hf_logging.disable_progress_bar()
+  hf_logging.set_verbosity_error()
 
   layers = parse_layers(args.layers)
   gid, total = worker_slot(args.host_index, args.host_count, args.worker_index, args.worker_count)
@@ -474,7 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
                   help="local Qwen3-VL folder (Hugging Face layout; nothing is downloaded)")
   ap.add_argument("--data", required=True, help="data directory (ipjax.data.records layout)")
   ap.add_argument("--out", required=True, help="KV directory to write (shared by all workers)")
-  ap.add_argument("--layers", default=",".join(map(str, DEFAULT_LAYERS)),
+  ap.add_argument("--layers", default=",".join(map(str, FUSED_VLM_LAYERS)),
                   help="zero-based VLM decoder layers")
   ap.add_argument("--split", default=None, help="comma-separated splits (default: every split in the data)")
   ap.add_argument("--device", default="cpu", help="cpu, cuda (GPU worker_index %% #GPUs) or cuda:N")
@@ -493,8 +500,8 @@ def build_parser() -> argparse.ArgumentParser:
   ap.add_argument("--prompt-order", default="frames_first", choices=sorted(PROMPT_VERSIONS),
                   help="frames then instruction (the paper's), or the instruction first so that the frames' KV "
                        "depends on the words (a recipe switch; ipjax.vlm.hf_kv)")
-  ap.add_argument("--max-vlm-tokens", type=int, default=256, help="image policy: token budget per frame")
-  ap.add_argument("--min-vlm-tokens", type=int, default=64, help="image policy: token floor per frame")
+  ap.add_argument("--max-vlm-tokens", type=int, default=VLM_MAX_TOKENS, help="image policy: token budget per frame")
+  ap.add_argument("--min-vlm-tokens", type=int, default=VLM_MIN_TOKENS, help="image policy: token floor per frame")
   ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
   ap.add_argument("--limit", type=int, default=None, help="do at most this many samples (a quick check)")
   ap.add_argument("--fail-on-bad", action="store_true", help="exit 1 if any sample was bad")
@@ -502,12 +509,21 @@ def build_parser() -> argparse.ArgumentParser:
   return ap
 
 
+def precompute_kv(vlm: str, data: str, out: str, **options) -> Summary:
+  """The job as a library call. `options` are the command's flags by their argument names (layers="8,15",
+  dtype="fp32", max_vlm_tokens=256, quiet=True, ...), defaults as on the command line; raises FatalError."""
+  args = build_parser().parse_args(["--vlm", vlm, "--data", data, "--out", out])
+  unknown = sorted(set(options) - set(vars(args)))
+  if unknown:
+    raise TypeError(f"precompute_kv: unknown options {unknown}")
+  for name, value in options.items():
+    setattr(args, name, value)
+  return run(args)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
   args = build_parser().parse_args(argv)
   try:
-    from transformers.utils import logging as hf_logging
-    hf_logging.disable_progress_bar()
-    hf_logging.set_verbosity_error()
     summary = run(args)
   except FatalError as e:
     print(f"error: {e}", file=sys.stderr)

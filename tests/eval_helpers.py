@@ -46,7 +46,7 @@ def random_params(cfg: IPerceiveConfig, seed: int = 0) -> dict[tuple[str, ...], 
 
 def write_checkpoint(directory: str, cfg: IPerceiveConfig | None = None, seed: int = 0,
                      settings: InferenceSettings = TINY_SETTINGS) -> str:
-  from convert.iperceive import save_checkpoint
+  from ipjax.weights.iperceive import save_checkpoint
   cfg = cfg or tiny_model_config()
   save_checkpoint(directory, random_params(cfg, seed), cfg)
   write_settings(directory, settings)

@@ -14,13 +14,13 @@ def random_kv(cfg: IPerceiveConfig, rng: np.random.Generator, b: int, s: int, vl
   n_img = vlm_grid[0] * vlm_grid[1]
   text_len = t_txt if text_len is None else text_len
   kv = {
-      "image_k": rng.normal(size=(b, L, s, t_img, kvh, hd)).astype(np.float32),
-      "image_v": rng.normal(size=(b, L, s, t_img, kvh, hd)).astype(np.float32),
-      "image_valid": np.broadcast_to(np.arange(t_img) < n_img, (b, s, t_img)).copy(),
-      "image_grid": np.tile(np.asarray(vlm_grid, np.int32), (b, s, 1)),
-      "text_k": rng.normal(size=(b, L, t_txt, kvh, hd)).astype(np.float32),
-      "text_v": rng.normal(size=(b, L, t_txt, kvh, hd)).astype(np.float32),
-      "text_valid": np.broadcast_to(np.arange(t_txt) < text_len, (b, t_txt)).copy(),
+      "kv_image_k": rng.normal(size=(b, L, s, t_img, kvh, hd)).astype(np.float32),
+      "kv_image_v": rng.normal(size=(b, L, s, t_img, kvh, hd)).astype(np.float32),
+      "kv_image_mask": np.broadcast_to(np.arange(t_img) < n_img, (b, s, t_img)).copy(),
+      "kv_image_grid": np.tile(np.asarray(vlm_grid, np.int32), (b, s, 1)),
+      "kv_text_k": rng.normal(size=(b, L, t_txt, kvh, hd)).astype(np.float32),
+      "kv_text_v": rng.normal(size=(b, L, t_txt, kvh, hd)).astype(np.float32),
+      "kv_text_mask": np.broadcast_to(np.arange(t_txt) < text_len, (b, t_txt)).copy(),
   }
   return kv
 
@@ -28,15 +28,15 @@ def random_kv(cfg: IPerceiveConfig, rng: np.random.Generator, b: int, s: int, vl
 def pad_kv(kv: dict, t_img: int, t_txt: int, rng: np.random.Generator) -> dict:
   """The same KV with extra (garbage-filled, masked) token slots up to t_img / t_txt."""
   out = dict(kv)
-  for name, axis, t in (("image_k", 3, t_img), ("image_v", 3, t_img), ("text_k", 2, t_txt), ("text_v", 2, t_txt)):
+  for name, axis, t in (("kv_image_k", 3, t_img), ("kv_image_v", 3, t_img), ("kv_text_k", 2, t_txt), ("kv_text_v", 2, t_txt)):
     a = kv[name]
     extra = list(a.shape)
     extra[axis] = t - a.shape[axis]
     out[name] = np.concatenate([a, rng.normal(size=extra).astype(a.dtype) * 10], axis=axis)
-  out["image_valid"] = np.concatenate(
-      [kv["image_valid"], np.zeros(kv["image_valid"].shape[:2] + (t_img - kv["image_valid"].shape[2],), bool)], 2)
-  out["text_valid"] = np.concatenate(
-      [kv["text_valid"], np.zeros((kv["text_valid"].shape[0], t_txt - kv["text_valid"].shape[1]), bool)], 1)
+  out["kv_image_mask"] = np.concatenate(
+      [kv["kv_image_mask"], np.zeros(kv["kv_image_mask"].shape[:2] + (t_img - kv["kv_image_mask"].shape[2],), bool)], 2)
+  out["kv_text_mask"] = np.concatenate(
+      [kv["kv_text_mask"], np.zeros((kv["kv_text_mask"].shape[0], t_txt - kv["kv_text_mask"].shape[1]), bool)], 1)
   return out
 
 
@@ -47,9 +47,9 @@ def pad_frames(images: np.ndarray, kv: dict, s: int, rng: np.random.Generator) -
   images = np.concatenate([images, rng.random((b, extra) + images.shape[2:], dtype=np.float32)], 1)
   mask = np.concatenate([np.ones((b, s0), bool), np.zeros((b, extra), bool)], 1)
   out = dict(kv)
-  for name in ("image_k", "image_v"):
+  for name in ("kv_image_k", "kv_image_v"):
     a = kv[name]
     out[name] = np.concatenate([a, rng.normal(size=a.shape[:2] + (extra,) + a.shape[3:]).astype(a.dtype)], 2)
-  out["image_valid"] = np.concatenate([kv["image_valid"], np.ones((b, extra, kv["image_valid"].shape[2]), bool)], 1)
-  out["image_grid"] = np.concatenate([kv["image_grid"], kv["image_grid"][:, :extra]], 1)
+  out["kv_image_mask"] = np.concatenate([kv["kv_image_mask"], np.ones((b, extra, kv["kv_image_mask"].shape[2]), bool)], 1)
+  out["kv_image_grid"] = np.concatenate([kv["kv_image_grid"], kv["kv_image_grid"][:, :extra]], 1)
   return images, mask, out

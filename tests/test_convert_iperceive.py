@@ -1,4 +1,4 @@
-"""Torch <-> ipjax conversion of the I-Perceive model (convert/iperceive.py, convert.to_torch,
+"""Torch <-> ipjax conversion of the I-Perceive model (ipjax/weights/iperceive.py, convert.to_torch,
 convert.from_torch), config (de)serialisation, and initialisation from VGGT (ipjax.model.init)."""
 
 from __future__ import annotations
@@ -16,12 +16,12 @@ from safetensors import safe_open
 from safetensors.numpy import load_file, save_file
 
 from convert import from_torch, to_torch
-from convert.iperceive import CONFIG_FILE, METADATA_KEY, config_json, key_maps, save_checkpoint
-from convert.mapping import torch_to_flax
+from ipjax.weights.iperceive import CONFIG_FILE, METADATA_KEY, config_json, key_maps, save_checkpoint
+from ipjax.weights.mapping import torch_to_flax
 from convert.torch_iperceive import IPerceiveReference, perturbed_state_dict
 from convert.torch_vggt import VGGTReference
 from convert.torch_vggt import perturbed_state_dict as vggt_state_dict
-from convert.vggt import import_vggt
+from ipjax.weights.vggt import import_vggt
 from ipjax.checkpoint import load_params, param_dict, save_params
 from ipjax.model.config import GeometryConfig, IPerceiveConfig, from_dict, to_dict
 from ipjax.model.init import create, from_params, init_from_vggt
@@ -230,12 +230,12 @@ def tiny_kv(cfg: IPerceiveConfig, b: int, s: int, seed: int) -> dict[str, torch.
   g = torch.Generator().manual_seed(seed)
   n, kvh, hd, t_img, t_txt = len(cfg.vlm_layers), cfg.vlm_kv_heads, cfg.vlm_head_dim, 8, 5
   grid = torch.tensor([[2, 3]] * s).expand(b, s, 2)
-  return {"image_k": torch.randn(b, n, s, t_img, kvh, hd, generator=g),
-          "image_v": torch.randn(b, n, s, t_img, kvh, hd, generator=g),
-          "image_valid": torch.arange(t_img) < 6 + torch.zeros(b, s, 1, dtype=torch.long), "image_grid": grid,
-          "text_k": torch.randn(b, n, t_txt, kvh, hd, generator=g),
-          "text_v": torch.randn(b, n, t_txt, kvh, hd, generator=g),
-          "text_valid": torch.arange(t_txt) < 4 + torch.zeros(b, 1, dtype=torch.long)}
+  return {"kv_image_k": torch.randn(b, n, s, t_img, kvh, hd, generator=g),
+          "kv_image_v": torch.randn(b, n, s, t_img, kvh, hd, generator=g),
+          "kv_image_mask": torch.arange(t_img) < 6 + torch.zeros(b, s, 1, dtype=torch.long), "kv_image_grid": grid,
+          "kv_text_k": torch.randn(b, n, t_txt, kvh, hd, generator=g),
+          "kv_text_v": torch.randn(b, n, t_txt, kvh, hd, generator=g),
+          "kv_text_mask": torch.arange(t_txt) < 4 + torch.zeros(b, 1, dtype=torch.long)}
 
 
 def test_ipjax_to_torch_to_ipjax_with_the_switches_is_bit_identical(tmp_path, capsys):

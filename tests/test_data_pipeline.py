@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from ipjax import geometry
+from ipjax import geometry, grids
 from ipjax.data import pipeline, records, synthetic
 from ipjax.data.kv_store import KVError, KVWriter, SampleKV
 from ipjax.data.pipeline import DataConfig, Source, make_loader
@@ -36,19 +36,19 @@ def take(loader, n):
 
 
 def test_resize_rule():
-  assert pipeline.resize_rule(968, 1296) == (392, 518)
-  assert pipeline.resize_rule(768, 1024) == (392, 518)
-  assert pipeline.resize_rule(480, 640) == (392, 518)
-  assert pipeline.resize_rule(96, 128) == (392, 518)
-  assert pipeline.resize_rule(1024, 768) == (518, 518)  # portrait: cropped to square
-  assert pipeline.resize_rule(500, 741) == (350, 518)  # the Middlebury motorcycle pair
-  assert pipeline.resize_rule(24, 32, image_width=56) == (42, 56)
+  assert grids.resize_rule(968, 1296) == (392, 518)
+  assert grids.resize_rule(768, 1024) == (392, 518)
+  assert grids.resize_rule(480, 640) == (392, 518)
+  assert grids.resize_rule(96, 128) == (392, 518)
+  assert grids.resize_rule(1024, 768) == (518, 518)  # portrait: cropped to square
+  assert grids.resize_rule(500, 741) == (350, 518)  # the Middlebury motorcycle pair
+  assert grids.resize_rule(24, 32, image_width=56) == (42, 56)
   # The same rule as the VLM image policy's geometric view.
-  from ipjax.vlm.image_policy import geometric_view
+  from ipjax.grids import geometric_view
   for h, w in [(968, 1296), (1024, 768), (500, 741), (240, 900), (900, 240)]:
-    assert pipeline.resize_rule(h, w) == tuple(geometric_view(h, w).size)
-  assert pipeline.source_window(24, 32, (42, 56)) == (0, 0, 24, 32)
-  y0, x0, y1, x1 = pipeline.source_window(1024, 768, (518, 518))
+    assert grids.resize_rule(h, w) == tuple(geometric_view(h, w).size)
+  assert grids.source_window(24, 32, (42, 56)) == (0, 0, 24, 32)
+  y0, x0, y1, x1 = grids.source_window(1024, 768, (518, 518))
   assert (x0, x1) == (0, 768) and y1 - y0 == 768 and y0 == 128
 
 

@@ -89,7 +89,8 @@ def test_model_errors_agree_with_the_trainers_on_loader_batches(evaluated, dirs)
 
   from ipjax.data.pipeline import device_batch, make_loader
   from ipjax.inference import MODEL_KEYS, load_model
-  from ipjax.train import model_inputs, pose_errors
+  from ipjax.model.inputs import model_inputs
+  from ipjax.train import pose_errors
   _, _, rows = evaluated
   model, _ = load_model(dirs["ckpt"])
   forward = jax.jit(lambda b: model(*model_inputs(b, 14))["target_pose_enc"])

@@ -130,8 +130,8 @@ def test_single_pose_model_is_unchanged():
 def model_from_reference(cfg: IPerceiveConfig, seed: int) -> IPerceive:
   """The model on the torch reference's perturbed weights (fast: no initialisation to compile; the hypothesis
   tokens N(0, 1), so the hypotheses differ clearly)."""
-  from convert.iperceive import key_maps
-  from convert.mapping import torch_to_flax
+  from ipjax.weights.iperceive import key_maps
+  from ipjax.weights.mapping import torch_to_flax
   from convert.torch_iperceive import perturbed_state_dict
   maps, abstract = key_maps(cfg)
   sd = perturbed_state_dict(cfg, seed)

@@ -72,7 +72,7 @@ def test_instruction_kv_steers_the_target(model, inputs):
   images, mask, kv = inputs
   set_gates(model, np.random.default_rng(3), 0.5)
   base = FORWARD(model, images, mask, kv)
-  other = dict(kv, text_v=kv["text_v"][::-1].copy())  # swap the two samples' instructions
+  other = dict(kv, kv_text_v=kv["kv_text_v"][::-1].copy())  # swap the two samples' instructions
   moved = FORWARD(model, images, mask, other)
   assert rel_l2(moved["target_pose_enc"], base["target_pose_enc"]) > 1e-3
 
@@ -124,7 +124,7 @@ def test_observed_frames_read_the_instruction_only_with_the_switch():
     m = create(lambda r: IPerceive(cfg, rngs=r), seed=2)
     set_gates(m, rng, 0.5)
     kv = random_kv(cfg, rng, 1, 1, (3, 4), t_img=12, t_txt=7)
-    other = dict(kv, text_k=kv["text_k"] + 1.0, text_v=kv["text_v"] * -1.0)
+    other = dict(kv, kv_text_k=kv["kv_text_k"] + 1.0, kv_text_v=kv["kv_text_v"] * -1.0)
     a, b = FORWARD(m, images, np.ones((1, 1), bool), kv), FORWARD(m, images, np.ones((1, 1), bool), other)
     # The observed frame's semantic tokens right after the first fusion (layer 0's frame half, before any
     # global attention could bring the target frame's reading of the words).

@@ -23,8 +23,8 @@ import pytest
 import torch
 
 from convert import torch_losses as TL
-from convert.iperceive import key_maps
-from convert.mapping import flax_to_torch, torch_to_flax
+from ipjax.weights.iperceive import key_maps
+from ipjax.weights.mapping import flax_to_torch, torch_to_flax
 from convert import torch_iperceive as TI
 from convert.torch_iperceive import IPerceiveReference, perturbed_state_dict
 from ipjax import losses as L
@@ -88,14 +88,14 @@ def make_inputs(case: Case, seed: int) -> tuple[np.ndarray, np.ndarray, dict]:
   grids = np.asarray(case.grids, np.int32)  # [B, S, 2]
   normal = lambda *shape: rng.normal(size=shape).astype(np.float32)
   kv = {
-      "image_k": normal(b, n_layers, s, case.t_img, kvh, hd),
-      "image_v": normal(b, n_layers, s, case.t_img, kvh, hd),
-      "image_valid": np.arange(case.t_img) < (grids[..., 0] * grids[..., 1])[..., None],
-      "image_grid": grids,
-      "text_k": normal(b, n_layers, case.t_txt, kvh, hd), "text_v": normal(b, n_layers, case.t_txt, kvh, hd),
-      "text_valid": np.arange(case.t_txt) < np.asarray(case.text_lens)[:, None],
+      "kv_image_k": normal(b, n_layers, s, case.t_img, kvh, hd),
+      "kv_image_v": normal(b, n_layers, s, case.t_img, kvh, hd),
+      "kv_image_mask": np.arange(case.t_img) < (grids[..., 0] * grids[..., 1])[..., None],
+      "kv_image_grid": grids,
+      "kv_text_k": normal(b, n_layers, case.t_txt, kvh, hd), "kv_text_v": normal(b, n_layers, case.t_txt, kvh, hd),
+      "kv_text_mask": np.arange(case.t_txt) < np.asarray(case.text_lens)[:, None],
   }
-  assert not kv["image_valid"].all() and not kv["text_valid"].all()  # padded KV tokens in every case
+  assert not kv["kv_image_mask"].all() and not kv["kv_text_mask"].all()  # padded KV tokens in every case
   return random_images(seed, b, s, *case.hw), np.asarray(case.frames, bool), kv
 
 
@@ -178,12 +178,12 @@ def test_reference_fusion_and_padding_behave(results):
   with torch.no_grad():
     plain = ref(*torch_inputs(images, mask, kv)[:2])
   assert rel_l2(plain["target_pose_enc"], want["target_pose_enc"]) > 1e-2
-  n_img = int(kv["image_valid"][1].sum(-1).max())
+  n_img = int(kv["kv_image_mask"][1].sum(-1).max())
   n_txt = case.text_lens[1]
-  trimmed = {"image_k": kv["image_k"][1:, :, :2, :n_img], "image_v": kv["image_v"][1:, :, :2, :n_img],
-             "image_valid": kv["image_valid"][1:, :2, :n_img], "image_grid": kv["image_grid"][1:, :2],
-             "text_k": kv["text_k"][1:, :, :n_txt], "text_v": kv["text_v"][1:, :, :n_txt],
-             "text_valid": kv["text_valid"][1:, :n_txt]}
+  trimmed = {"kv_image_k": kv["kv_image_k"][1:, :, :2, :n_img], "kv_image_v": kv["kv_image_v"][1:, :, :2, :n_img],
+             "kv_image_mask": kv["kv_image_mask"][1:, :2, :n_img], "kv_image_grid": kv["kv_image_grid"][1:, :2],
+             "kv_text_k": kv["kv_text_k"][1:, :, :n_txt], "kv_text_v": kv["kv_text_v"][1:, :, :n_txt],
+             "kv_text_mask": kv["kv_text_mask"][1:, :n_txt]}
   with torch.no_grad():
     alone = ref(*torch_inputs(np.ascontiguousarray(images[1:, :2]), mask[1:, :2], trimmed))
   keep = [0, 1, -1]  # the two real frames and the target

@@ -12,10 +12,10 @@ import pytest
 import torch
 from flax import nnx
 
-from convert import qwen3vl as cq
+from ipjax.vlm import hf_checkpoint as wq
 from ipjax import optim
 from ipjax.model.init import from_params
-from ipjax.vlm import hf_kv, qwen3vl as q
+from ipjax.vlm import hf_kv, qwen3vl as q, qwen3vl_inputs as qi
 from ipjax.vlm.lora import LORA_RULES, LoRAConfig, LoRALinear, merge_lora, with_base_params
 from tests.qwen3vl_helpers import (INSTRUCTION, LAYERS, frames, hf_reference, process, rel,
                                     write_perturbed_tiny)
@@ -43,9 +43,9 @@ class WithHead(nnx.Module):
 def setup(tmp_path_factory):
   path = write_perturbed_tiny(str(tmp_path_factory.mktemp("lora_tiny")), seed=3)
   vlm = hf_kv.load_vlm(path, dtype="fp32")
-  base, _, cfg = cq.import_hf(path)
+  base, _, cfg = wq.import_hf(path)
   inputs = process(vlm, [frames(1, 1, 96, 128)[0], frames(2, 1, 128, 96)[0]], [INSTRUCTION], [2])
-  batch = q.prepare_batch(inputs, cfg)
+  batch = qi.prepare_batch(inputs, cfg)
   fwd = jax.jit(lambda m, b: m(b))
   return dict(path=path, vlm=vlm, base=base, cfg=cfg, inputs=inputs, batch=batch, fwd=fwd)
 
@@ -115,7 +115,7 @@ def test_training_moves_only_trainable_params_and_merged_export_matches_transfor
   vlm_params = {p[1:]: v for p, v in after.items() if p[0] == "vlm"}
   out_dir = str(tmp_path / "merged")
   with open(f"{setup['path']}/config.json") as f:
-    cq.export_hf(vlm_params, json.load(f), out_dir, base=setup["path"], lora_alpha=LORA.alpha)
+    wq.export_hf(vlm_params, json.load(f), out_dir, base=setup["path"], lora_alpha=LORA.alpha)
   lora_kv = setup["fwd"](trained.vlm, setup["batch"])
   merged_vlm = hf_kv.load_vlm(out_dir, dtype="fp32")
   hk, hv, _ = hf_reference(merged_vlm, setup["inputs"])

@@ -79,7 +79,7 @@ def test_oracle_directory_matches_the_source_layout(smoke_data, tmp_path, kind):
 def smoke_data():
   """The smoke recipe's built-in data and KV (generated once per machine by the trainer's helper)."""
   from configs.pretrain import get_config
-  from ipjax import train
+  from ipjax import builtin_data
   config = get_config("smoke")
-  train.ensure_builtin_data(config)
+  builtin_data.ensure_builtin_data(config)
   return config.data.sources[0]["path"], config.data.sources[0]["kv"]

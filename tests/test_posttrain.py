@@ -1,6 +1,7 @@
 """Post-training (configs/posttrain.py): the recipe's settings, the in-loop VLM's KV against the precompute
 job's, and the smoke run from a pre-training checkpoint (resume, what moves, exports)."""
 
+import dataclasses
 import json
 import os
 
@@ -13,6 +14,7 @@ import torch
 from configs import posttrain, pretrain
 from ipjax import optim
 from ipjax import train as T
+from ipjax import builtin_data
 from ipjax.data.pipeline import make_loader
 from tests.test_train import ROOT, apply_updates, losses_by_step, smoke_config
 
@@ -65,12 +67,12 @@ def test_in_loop_kv_equals_the_precomputed_kv():
   """The same samples through the loader twice: with stored KV (ipjax.precompute, bf16) and with the VLM's
   inputs run through the jitted Flax VLM. Masks and grids are equal, values agree with the stored bf16
   bits to one bf16 step, and with the precompute job's own float32 extraction to 1e-5."""
-  from convert import qwen3vl as cq
+  from ipjax.vlm import hf_checkpoint as wq
   from ipjax.model.init import from_params
   from ipjax.vlm import hf_kv, inloop, qwen3vl as q
   from ipjax.data import records
 
-  T.ensure_builtin_data(smoke_config())  # the smoke data, the tiny VLM and its stored KV
+  builtin_data.ensure_builtin_data(smoke_config())  # the smoke data, the tiny VLM and its stored KV
   c = pretrain.get_config("smoke")
   common = dict(sources=[dict(path=SMOKE_DATA, weight=1.0, kv=SMOKE_DATA + "_kv")], batch_size=3,
                 max_frames=6, image_width=c.data.image_width, num_workers=0,
@@ -78,14 +80,14 @@ def test_in_loop_kv_equals_the_precomputed_kv():
                 augment=False, shuffle=False, repeat=False)
   with make_loader({**common, "load_kv": True}, "val") as loader:
     stored = next(loader)
-  vlm_data = {**common, "vlm_path": TINY_VLM, "vlm_max_tokens": c.vlm.max_tokens,
-              "vlm_min_tokens": c.vlm.min_tokens}
+  vlm_inputs = inloop.LoaderInputs(TINY_VLM, max_tokens=c.vlm.max_tokens, min_tokens=c.vlm.min_tokens)
+  vlm_data = {**common, "sample_inputs": vlm_inputs}
   with make_loader(vlm_data, "val") as loader:
     batch = next(loader)
   np.testing.assert_array_equal(batch["images"], stored["images"])
   assert len(set(batch["num_observed"].tolist())) > 1  # padded frames inside the batch
 
-  base, _, cfg = cq.import_hf(TINY_VLM)
+  base, _, cfg = wq.import_hf(TINY_VLM)
   vlm = from_params(lambda r: q.Qwen3VL(cfg, kv_layers=tuple(c.vlm.layers), rngs=r), base)
   run_vlm = jax.jit(inloop.vlm_kv)
   kv = run_vlm(vlm, {k: v for k, v in batch.items() if k.startswith("vlm_")})
@@ -116,7 +118,8 @@ def test_in_loop_kv_equals_the_precomputed_kv():
 
   # The instruction-first prompt (vlm.prompt_order): in the loop as in the precompute job, and the frames'
   # KV now depends on the words while the instruction's no longer depends on the frames.
-  with make_loader({**vlm_data, "vlm_prompt_order": "instruction_first"}, "val") as loader:
+  first = dataclasses.replace(vlm_inputs, prompt_order="instruction_first")
+  with make_loader({**vlm_data, "sample_inputs": first}, "val") as loader:
     first = next(loader)
   kv_first = {k: np.asarray(v) for k, v in run_vlm(vlm, {k: v for k, v in first.items()
                                                            if k.startswith("vlm_")}).items()}
@@ -190,7 +193,7 @@ def test_smoke_posttrain_from_pretrain_checkpoint_resumes_bit_identically_and_ex
 
 @pytest.mark.slow
 def test_only_adapters_and_geometric_params_move_base_vlm_has_no_optimizer_state(pretrained, tmp_path):
-  from convert import qwen3vl as cq
+  from ipjax.vlm import hf_checkpoint as wq
   config = post_config(pretrained)
   run = T.build(config, str(tmp_path))
   vlm_train = [k for k in run.state["params"] if k.startswith("vlm.")]
@@ -198,7 +201,7 @@ def test_only_adapters_and_geometric_params_move_base_vlm_has_no_optimizer_state
   assert len(vlm_train) == 2 * len(config.vlm.lora.targets)
   assert run.frozen and all(k.startswith("vlm.") and "lora_" not in k for k in run.frozen)
   # The base VLM is exactly the HF folder's weights, and the optimizer holds nothing for it.
-  hf = {"vlm." + ".".join(k): v for k, v in cq.import_hf(TINY_VLM)[0].items()}
+  hf = {"vlm." + ".".join(k): v for k, v in wq.import_hf(TINY_VLM)[0].items()}
   assert set(hf) == set(run.frozen)
   for k, v in hf.items():
     np.testing.assert_array_equal(np.asarray(run.frozen[k]), v)
@@ -209,7 +212,7 @@ def test_only_adapters_and_geometric_params_move_base_vlm_has_no_optimizer_state
   assert train_size * 2 <= opt_size <= train_size * 2 + 64  # Adam moments of the trainable set (+ counts)
   # The same base weights from an Orbax directory of `python -m convert.qwen3vl` (vlm.checkpoint).
   from ipjax.checkpoint import save_params
-  save_params(str(tmp_path / "vlm_flax"), cq.import_hf(TINY_VLM)[0])
+  save_params(str(tmp_path / "vlm_flax"), wq.import_hf(TINY_VLM)[0])
   other = T.build(post_config(pretrained, **{"vlm.checkpoint": str(tmp_path / "vlm_flax")}), str(tmp_path))
   assert set(other.frozen) == set(run.frozen)
   for k, v in hf.items():

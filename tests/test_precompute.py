@@ -301,7 +301,7 @@ def dataset(n, seed=0):
 
 
 def vlm_policy_name():
-  from ipjax.vlm.image_policy import VLMImagePolicy
+  from ipjax.grids import VLMImagePolicy
   return VLMImagePolicy(max_tokens=16, min_tokens=4).describe()
 
 

@@ -6,10 +6,8 @@ import base64
 import json
 import os
 import threading
-import time
 import urllib.error
 import urllib.request
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
 import pytest
@@ -20,6 +18,7 @@ from ipjax.rank import __main__ as cli
 from ipjax.rank import cases as C
 from ipjax.rank import human, judge, stats
 from tests import eval_helpers as H
+from tests.chat_stub import ChatStub
 
 
 class Oracle:
@@ -94,65 +93,23 @@ def test_prepare_renders_every_view_once_and_blacks_out_infeasible_cameras(evalu
 
 # ------------------------------------------------------------------------------------------- the judge
 
-class Stub:
-  """A loopback OpenAI-compatible chat server. `script` maps the request number (from 1) to a behaviour:
-  'prefer' (rank the candidate whose image is `preferred` first), 'prose', 'duplicate', 'slow', '500',
-  '400'. Requests beyond the script get 'prefer'."""
-
-  def __init__(self, preferred_images: set[str]):
-    self.preferred, self.script, self.requests, self.lock = preferred_images, {}, [], threading.Lock()
-    stub = self
-
-    class Handler(BaseHTTPRequestHandler):
-      def log_message(self, *args):
-        pass
-
-      def do_POST(self):
-        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
-        with stub.lock:
-          stub.requests.append((self.path, body))
-          behaviour = stub.script.get(len(stub.requests), "prefer")
-        if behaviour in ("500", "400"):
-          self.send_response(int(behaviour))
-          self.end_headers()
-          return
-        if behaviour == "slow":
-          time.sleep(1.5)
-        content = stub.answer(body, behaviour)
-        data = json.dumps({"choices": [{"message": {"role": "assistant", "content": content}}]}).encode()
-        self.send_response(200)
-        self.send_header("Content-Type", "application/json")
-        self.send_header("Content-Length", str(len(data)))
-        self.end_headers()
-        try:
-          self.wfile.write(data)
-        except BrokenPipeError:  # the client gave up (the slow case)
-          pass
-
-    self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-    self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
-    self.thread.start()
-    self.url = f"http://127.0.0.1:{self.server.server_port}/v1"
-
-  def answer(self, body: dict, behaviour: str) -> str:
-    content = body["messages"][1]["content"]
-    labels, preferred = [], None
-    for i, part in enumerate(content):
-      if part["type"] == "text" and part["text"].startswith("Candidate "):
-        lab = part["text"][len("Candidate "):-1]
-        labels.append(lab)
-        if content[i + 1]["image_url"]["url"].split(",", 1)[1] in self.preferred:
-          preferred = lab
-    ranking = [preferred] + [lab for lab in labels if lab != preferred]
-    if behaviour == "prose":
-      return "I think " + ", ".join(ranking) + " in that order."
-    if behaviour == "duplicate":
-      ranking = ranking[:-1] + ranking[:1]
-    return "```json\n" + json.dumps({"ranking": ranking}) + "\n```"
-
-  def close(self):
-    self.server.shutdown()
-    self.server.server_close()
+def rank_answer(preferred: set[str], body: dict, behaviour: str) -> str:
+  """A judge that ranks the candidate whose image (base64) is in `preferred` first, the others in label
+  order. Behaviours: 'prefer' (that ranking), 'prose', 'duplicate' (a label twice)."""
+  content = body["messages"][1]["content"]
+  labels, best = [], None
+  for i, part in enumerate(content):
+    if part["type"] == "text" and part["text"].startswith("Candidate "):
+      lab = part["text"][len("Candidate "):-1]
+      labels.append(lab)
+      if content[i + 1]["image_url"]["url"].split(",", 1)[1] in preferred:
+        best = lab
+  ranking = [best] + [lab for lab in labels if lab != best]
+  if behaviour == "prose":
+    return "I think " + ", ".join(ranking) + " in that order."
+  if behaviour == "duplicate":
+    ranking = ranking[:-1] + ranking[:1]
+  return "```json\n" + json.dumps({"ranking": ranking}) + "\n```"
 
 
 def oracle_images(out: str, cases) -> set[str]:
@@ -166,7 +123,8 @@ def oracle_images(out: str, cases) -> set[str]:
 
 @pytest.fixture
 def stub(evaluated):
-  s = Stub(oracle_images(evaluated[1], evaluated[3]))
+  preferred = oracle_images(evaluated[1], evaluated[3])
+  s = ChatStub(lambda body, behaviour: rank_answer(preferred, body, behaviour), default="prefer")
   yield s
   s.close()
 

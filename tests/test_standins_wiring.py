@@ -10,6 +10,7 @@ import pytest
 
 from configs.pretrain import get_config
 from ipjax import train as T
+from ipjax import builtin_data
 from ipjax.checkpoint import load_params
 from ipjax.data.kv_store import KVStore
 
@@ -28,19 +29,19 @@ def smoke_with_standins(tmp_path):
 def test_paths_resolve_once_on_every_process(tmp_path):
   c = smoke_with_standins(tmp_path)
   c.oracle_kv = "image"
-  base = T.resolve_builtin_paths(c)
-  assert base == [str(tmp_path / "kv") + T.STANDIN_KV_SUFFIX]
-  assert c.data.sources[0]["kv"] == T.oracle_kv_dir(base[0], "image")
+  base = builtin_data.resolve_builtin_paths(c)
+  assert base == [str(tmp_path / "kv") + builtin_data.STANDIN_KV_SUFFIX]
+  assert c.data.sources[0]["kv"] == builtin_data.oracle_kv_dir(base[0], "image")
   assert c.vlm.path == c.vlm_standin.out
   assert c.init.vggt_checkpoint == os.path.join(c.geometry_standin.out, "orbax")
-  assert T.resolve_builtin_paths(c) == base and c.data.sources[0]["kv"] == T.oracle_kv_dir(base[0], "image")
+  assert builtin_data.resolve_builtin_paths(c) == base and c.data.sources[0]["kv"] == builtin_data.oracle_kv_dir(base[0], "image")
   plain = get_config("smoke")
-  assert T.resolve_builtin_paths(plain) == [plain.data.sources[0]["kv"]] and plain.vlm.path == "data/tiny_vlm"
+  assert builtin_data.resolve_builtin_paths(plain) == [plain.data.sources[0]["kv"]] and plain.vlm.path == "data/tiny_vlm"
 
 
 def test_main_command_builds_and_uses_both_standins(tmp_path):
   c = smoke_with_standins(tmp_path)
-  T.ensure_builtin_data(c)
+  builtin_data.ensure_builtin_data(c)
   kv_dir = c.data.sources[0]["kv"]
   with open(os.path.join(kv_dir, "kv_manifest.json")) as f:
     manifest = json.load(f)

@@ -10,6 +10,7 @@ import pytest
 from configs.common import FREEZE_DINO
 from configs.pretrain import get_config
 from ipjax import train as T
+from ipjax import builtin_data
 from tests.sharded_utils import assert_8_devices_match_1
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -90,7 +91,7 @@ def test_nan_guard_skips_and_stops(tmp_path):
 def test_frozen_parameters_do_not_move_and_have_no_optimizer_state(tmp_path):
   from ipjax.data.pipeline import make_loader
   config = smoke_config(**{"optim.trainable": FREEZE_DINO})
-  T.ensure_builtin_data(config)
+  builtin_data.ensure_builtin_data(config)
   run = T.build(config, str(tmp_path))
   dino = [k for k in run.frozen]
   assert dino and all(k.startswith("aggregator.patch_embed.") for k in dino)
@@ -114,7 +115,7 @@ def test_frozen_parameters_do_not_move_and_have_no_optimizer_state(tmp_path):
 def test_8_devices_2x2x2_match_1_device():
   """data x fsdp x tensor = 2 x 2 x 2 on 8 fake CPU devices against 1 device: losses and parameters after
   3 steps agree to float32 reduction-order noise (rtol 1e-4)."""
-  T.ensure_builtin_data(smoke_config())
+  builtin_data.ensure_builtin_data(smoke_config())
   assert_8_devices_match_1("from tests.test_train import smoke_config", 'smoke_config(**{"data.batch_size": 4})',
                            3, ("fusion.q_proj.kernel", "aggregator.frame_blocks.mlp.fc1.kernel",
                                "camera_head.pose_branch.fc2.bias"), "aggregator.frame_blocks.mlp.fc1.kernel")
@@ -124,7 +125,7 @@ def test_builtin_data_is_found_from_another_directory_by_its_paths(tmp_path, mon
   """The built-in parts live where the config's paths say, relative to the working directory (README
   "Train"): run from elsewhere with the paths pointing at the existing data, nothing is regenerated."""
   config = smoke_config()
-  T.ensure_builtin_data(config)  # made (or found) from the repository root
+  builtin_data.ensure_builtin_data(config)  # made (or found) from the repository root
   moved = smoke_config()
   moved.synthetic.dir = os.path.join(ROOT, moved.synthetic.dir)
   moved.vlm.path = os.path.join(ROOT, moved.vlm.path)
@@ -137,19 +138,20 @@ def test_builtin_data_is_found_from_another_directory_by_its_paths(tmp_path, mon
 
   from ipjax import precompute
   from ipjax.data import synthetic
-  monkeypatch.setattr(synthetic, "main", fail)
+  monkeypatch.setattr(synthetic, "generate", fail)
   monkeypatch.setattr("ipjax.vlm.tiny.write_tiny", fail)
-  real_precompute = precompute.main
+  real_precompute = precompute.precompute_kv
   calls = []
-  monkeypatch.setattr(precompute, "main", lambda argv: calls.append(argv) or real_precompute(argv))
-  T.ensure_builtin_data(moved)
-  assert [a[a.index("--out") + 1] for a in calls] == [moved.data.sources[0]["kv"]]  # it finds all done
+  monkeypatch.setattr(precompute, "precompute_kv",
+                      lambda vlm, data, out, **kw: calls.append(out) or real_precompute(vlm, data, out, **kw))
+  builtin_data.ensure_builtin_data(moved)
+  assert calls == [moved.data.sources[0]["kv"]]  # it resumes the KV job, which finds everything done
   assert not os.listdir(tmp_path)  # nothing written where it runs
 
 
 def test_epoch_schedule_counts_the_train_split():
   config = smoke_config()
-  T.ensure_builtin_data(config)
+  builtin_data.ensure_builtin_data(config)
   from ipjax.data import records
   n = len(records.open_split(config.synthetic.dir, "train"))
   assert T._split_count(config.synthetic.dir, "train") == n > 0

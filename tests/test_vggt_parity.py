@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from convert.torch_vggt import VGGTReference, perturbed_state_dict
-from convert.vggt import export_vggt, import_vggt
+from ipjax.weights.vggt import export_vggt, import_vggt
 from ipjax.checkpoint import param_dict
 from ipjax.model.init import from_params
 from ipjax.model.config import GeometryConfig

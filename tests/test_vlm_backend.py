@@ -159,6 +159,7 @@ def test_a_post_training_vlm_folder_loads_with_its_adapters_merged(dirs, tmp_pat
 
   from ipjax.checkpoint import load_params, param_dict, save_params
   from ipjax.vlm import qwen3vl as q
+  from ipjax.vlm import qwen3vl_inputs as qi
   from ipjax.vlm.lora import LoRAConfig, with_base_params
   cfg = q.Qwen3VLConfig.from_pretrained(dirs["vlm"])
   lora = LoRAConfig(rank=2, alpha=4.0, dropout=0.0)
@@ -176,7 +177,7 @@ def test_a_post_training_vlm_folder_loads_with_its_adapters_merged(dirs, tmp_pat
   loaded = flax_kv.load(str(folder), layers, 16, 4)
   proc = loaded.proc
   inputs = proc.prepare([(frames(1, 2, 48, 64), INSTRUCTIONS[0])], "frames_first")
-  batch = q.prepare_batch(inputs, cfg)
+  batch = qi.prepare_batch(inputs, cfg)
   want = jax.jit(lambda m, b: m(b))(trained, batch)
   got = jax.jit(lambda m, b: m(b))(loaded.model, batch)
   base = flax_kv.load(dirs["converted"], layers, 16, 4).model  # the adapters do change the KV

@@ -11,9 +11,9 @@ import torch
 from flax import nnx
 from transformers.vision_utils import get_vision_interpolation_indices_and_weights, get_vision_position_ids
 
-from convert import qwen3vl as cq
+from ipjax.vlm import hf_checkpoint as wq
 from ipjax.model.init import from_params
-from ipjax.vlm import hf_kv, qwen3vl as q
+from ipjax.vlm import hf_kv, qwen3vl as q, qwen3vl_inputs as qi
 from tests.qwen3vl_helpers import (INSTRUCTION, LAYERS, frames, hf_reference, process, rel,
                                     write_perturbed_tiny)
 
@@ -24,7 +24,7 @@ torch.set_num_threads(1)
 def setup(tmp_path_factory):
   path = write_perturbed_tiny(str(tmp_path_factory.mktemp("qwen3vl_tiny")), seed=1)
   vlm = hf_kv.load_vlm(path, dtype="fp32")
-  params, _, cfg = cq.import_hf(path)
+  params, _, cfg = wq.import_hf(path)
   model = from_params(lambda r: q.Qwen3VL(cfg, kv_layers=LAYERS, rngs=r), params)
   fwd = jax.jit(lambda m, b: m(b))
   full = jax.jit(lambda m, b: m(b, return_hidden=True))
@@ -42,7 +42,7 @@ def test_kv_and_hidden_match_transformers_with_images_of_two_sizes(setup):
   grid = inputs["image_grid_thw"].numpy()
   assert grid[0].tolist() != grid[1].tolist()
   hk, hv, hh = hf_reference(vlm, inputs)
-  batch = q.prepare_batch(inputs, cfg)
+  batch = qi.prepare_batch(inputs, cfg)
   out = setup["full"](model, batch)
   for i, l in enumerate(LAYERS):
     assert rel(out["k"][i], hk[i]) <= 1e-5, (l, rel(out["k"][i], hk[i]))
@@ -55,7 +55,7 @@ def test_kv_and_hidden_match_transformers_with_images_of_two_sizes(setup):
   np.testing.assert_array_equal(np.asarray(short["v"]), np.asarray(out["v"]))
   # Per-frame slices (each its own grid) also agree, at the precompute's slice positions.
   layouts = [hf_kv.locate_tokens(inputs["input_ids"][0].numpy(), grid, vlm.ids, 2)]
-  layouts2 = q.token_layouts(batch, grid, vlm.ids, cfg.vision.spatial_merge_size)
+  layouts2 = qi.token_layouts(batch, grid, vlm.ids, cfg.vision.spatial_merge_size)
   np.testing.assert_array_equal(layouts2[0].frame_start, layouts[0].frame_start)
   for s, (h, w) in zip(layouts[0].frame_start, layouts[0].grid):
     sl = slice(int(s), int(s + h * w))
@@ -66,7 +66,7 @@ def test_deepstack_matters_here(setup):
   """Guards the parity test: without the deepstack additions layer-8 K would be visibly different."""
   vlm, cfg, model = setup["vlm"], setup["cfg"], setup["model"]
   inputs = process(vlm, two_sizes(3), [INSTRUCTION], [2])
-  batch = q.prepare_batch(inputs, cfg)
+  batch = qi.prepare_batch(inputs, cfg)
   hk, _, _ = hf_reference(vlm, inputs)
   model_nods = from_params(lambda r: q.Qwen3VL(cfg, kv_layers=LAYERS, rngs=r), setup["params"])
   model_nods.visual.deepstack_merger_list[0].linear_fc2.kernel[...] = jnp.zeros_like(
@@ -85,12 +85,12 @@ def test_fusion_kv_layout_equals_the_precompute_job(setup):
   items = [(frames(5, 2, 128, 128), INSTRUCTION), (frames(6, 3, 128, 128), "go to the door")]
   ref = hf_kv.extract_kv(vlm, items, LAYERS, storage_bf16=False)
   inputs = hf_kv.prepare_inputs(vlm, items)
-  batch = q.prepare_batch(inputs, cfg)
+  batch = qi.prepare_batch(inputs, cfg)
   out = setup["fwd"](model, batch)
-  layouts = q.token_layouts(batch, inputs["image_grid_thw"], vlm.ids, cfg.vision.spatial_merge_size)
-  ours = q.sample_kv(out, layouts, LAYERS, storage_bf16=False)
-  index = q.kv_index(layouts)
-  gathered = jax.jit(q.gather_kv)(out, index)
+  layouts = qi.token_layouts(batch, inputs["image_grid_thw"], vlm.ids, cfg.vision.spatial_merge_size)
+  ours = qi.sample_kv(out, layouts, LAYERS, storage_bf16=False)
+  index = qi.kv_index(layouts)
+  gathered = jax.jit(qi.gather_kv)(out, index)
   for b, (r, o) in enumerate(zip(ref, ours)):
     assert o.layers == r.layers
     np.testing.assert_array_equal(o.image_grid, r.image_grid)
@@ -105,7 +105,7 @@ def test_fusion_kv_layout_equals_the_precompute_job(setup):
     assert not np.asarray(gathered["text_k"][b, :, t:]).any()
     assert gathered["frame_valid"][b].sum() == f and gathered["text_valid"][b].sum() == t
   # bf16 storage: the same rounding as the precompute's writer (nearest even), up to 1-ulp ties.
-  bf = q.sample_kv(out, layouts, LAYERS)[0]
+  bf = qi.sample_kv(out, layouts, LAYERS)[0]
   assert bf.image_k.dtype == ml_dtypes.bfloat16
   assert rel(bf.image_k.astype(np.float32), ref[0].image_k) < 1e-2
 
@@ -116,7 +116,7 @@ def test_mrope_positions_match_get_rope_index(setup):
   inputs = process(vlm, imgs, ["short", INSTRUCTION], [1, 2])
   want, _ = vlm.model.get_rope_index(inputs["input_ids"], inputs["mm_token_type_ids"],
                                      inputs["image_grid_thw"], attention_mask=inputs["attention_mask"])
-  got = q.mrope_position_ids(inputs["input_ids"], inputs["attention_mask"], inputs["image_grid_thw"],
+  got = qi.mrope_position_ids(inputs["input_ids"], inputs["attention_mask"], inputs["image_grid_thw"],
                              cfg.image_token_id, 2)
   np.testing.assert_array_equal(got, want.numpy())
   assert inputs["attention_mask"].numpy().min() == 0  # the short sample is right-padded
@@ -125,7 +125,7 @@ def test_mrope_positions_match_get_rope_index(setup):
 def test_vision_positions_and_position_grid_taps_match_transformers(setup):
   cfg = setup["cfg"].vision
   grid = torch.tensor([[1, 6, 8], [1, 10, 6], [1, 4, 4]])
-  lay = q.vision_layout(grid.numpy(), cfg)
+  lay = qi.vision_layout(grid.numpy(), cfg)
   side = int(cfg.num_position_embeddings ** 0.5)
   idx, wgt = get_vision_interpolation_indices_and_weights(grid, side, mode="bilinear", align_corners=True,
                                                           spatial_merge_size=2)
@@ -207,7 +207,7 @@ def test_bad_inputs_are_named(setup):
   inputs = process(vlm, two_sizes(), [INSTRUCTION], [2])
   short = dict(inputs, pixel_values=inputs["pixel_values"][:-4])
   with pytest.raises(ValueError, match="pixel_values"):
-    q.prepare_batch(short, cfg)
+    qi.prepare_batch(short, cfg)
   with pytest.raises(ValueError, match="image_grid_thw"):
-    q.prepare_batch(dict(inputs, image_grid_thw=inputs["image_grid_thw"][:1],
+    qi.prepare_batch(dict(inputs, image_grid_thw=inputs["image_grid_thw"][:1],
                          pixel_values=inputs["pixel_values"][:48]), cfg)

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from ipjax.vlm import hf_kv, image_policy, tiny
-from ipjax.vlm.image_policy import GeoView, VLMImagePolicy
+from ipjax import grids
+from ipjax.vlm import hf_kv, tiny
+from ipjax.grids import GeoView, VLMImagePolicy
 
 torch.set_num_threads(1)
 
@@ -176,10 +177,10 @@ def test_processor_applies_the_policy(tiny_dir):
 
 
 def test_geometric_view_is_vggt_crop_mode():
-  assert image_policy.geometric_view(968, 1296) == GeoView((392, 518), (28, 37), (0.0, 0.0, 1.0, 1.0))
-  assert image_policy.geometric_view(480, 640).grid == (28, 37)
-  assert image_policy.geometric_view(500, 741).size == (350, 518)  # the motorcycle pair (data_and_eval spec)
-  portrait = image_policy.geometric_view(1024, 768)  # resized to 686 x 518 (H x W), centre-cropped to 518
+  assert grids.geometric_view(968, 1296) == GeoView((392, 518), (28, 37), (0.0, 0.0, 1.0, 1.0))
+  assert grids.geometric_view(480, 640).grid == (28, 37)
+  assert grids.geometric_view(500, 741).size == (350, 518)  # the Middlebury motorcycle pair
+  portrait = grids.geometric_view(1024, 768)  # resized to 686 x 518 (H x W), centre-cropped to 518
   assert portrait.size == (518, 518) and portrait.grid == (37, 37)
   np.testing.assert_allclose(portrait.crop, (84 / 686, 0.0, (84 + 518) / 686, 1.0))
 
@@ -194,7 +195,7 @@ def _pixel_space_positions(frame_hw, vlm_grid, geo: GeoView, crop_px=None):
     for c in range(w):
       y, x = (r + 0.5) * H / h, (c + 0.5) * W / w  # stored-frame pixels (the VLM image is a plain resize)
       if crop_px is None:  # VGGT: resize the whole frame to the uncropped geometric height, then crop
-        full_h = round(H * (image_policy.GEO_WIDTH / W) / 14) * 14
+        full_h = round(H * (grids.GEO_WIDTH / W) / 14) * 14
         top = (full_h - gh) // 2
         gy, gx = y * full_h / H - top, x * gw / W
       else:
@@ -208,9 +209,9 @@ def _pixel_space_positions(frame_hw, vlm_grid, geo: GeoView, crop_px=None):
 def test_vlm_token_positions_match_pixel_geometry(frame_hw):
   policy = VLMImagePolicy()
   grid = policy.grid(*frame_hw)
-  geo = image_policy.geometric_view(*frame_hw)
+  geo = grids.geometric_view(*frame_hw)
   t_max = grid[0] * grid[1] + 5
-  pos, valid = image_policy.vlm_token_positions(np.array(grid), geo.grid, t_max, geo.crop)
+  pos, valid = grids.vlm_token_positions(np.array(grid), geo.grid, t_max, geo.crop)
   n = grid[0] * grid[1]
   assert pos.shape == (t_max, 2) and valid.tolist() == [True] * n + [False] * 5
   np.testing.assert_allclose(np.asarray(pos[:n]), _pixel_space_positions(frame_hw, grid, geo), atol=2e-5)
@@ -224,9 +225,9 @@ def test_positions_with_a_train_time_crop_and_batched_traced_grids():
   crop_px = (40.0, 60.0, 352.0, 472.0)  # a crop-zoom of the geometric image, in stored-frame pixels
   crop = (crop_px[0] / 392, crop_px[1] / 518, crop_px[2] / 392, crop_px[3] / 518)
   geo = GeoView((392, 518), geo_grid, crop)
-  grids = np.array([[12, 16], [12, 16], [0, 0]], np.int32)  # two frames and one padded frame
-  fn = jax.jit(lambda g: image_policy.vlm_token_positions(g, geo_grid, 200, crop))
-  pos, valid = fn(jnp.asarray(grids))
+  token_grids = np.array([[12, 16], [12, 16], [0, 0]], np.int32)  # two frames and one padded frame
+  fn = jax.jit(lambda g: grids.vlm_token_positions(g, geo_grid, 200, crop))
+  pos, valid = fn(jnp.asarray(token_grids))
   assert pos.shape == (3, 200, 2) and valid.sum(-1).tolist() == [192, 192, 0]
   want = _pixel_space_positions(frame_hw, (12, 16), geo, crop_px)
   np.testing.assert_allclose(np.asarray(pos[1, :192]), want, atol=2e-5)
@@ -235,17 +236,17 @@ def test_positions_with_a_train_time_crop_and_batched_traced_grids():
 
 def test_patch_and_text_positions():
   from ipjax.model import rope
-  pp = np.asarray(image_policy.geo_patch_positions((3, 4)))
+  pp = np.asarray(grids.geo_patch_positions((3, 4)))
   assert pp.shape == (12, 2) and pp[5].tolist() == [1.0, 1.0] and pp[11].tolist() == [2.0, 3.0]
   # offset=1 is the geometric model's own patch convention (special tokens at 0).
-  np.testing.assert_array_equal(image_policy.geo_patch_positions((3, 4), offset=1.0),
+  np.testing.assert_array_equal(grids.geo_patch_positions((3, 4), offset=1.0),
                                 rope.patch_positions(3, 4, 0))
-  a, _ = image_policy.vlm_token_positions(np.array([2, 3]), (3, 4), 6)
-  b, _ = image_policy.vlm_token_positions(np.array([2, 3]), (3, 4), 6, offset=1.0)
+  a, _ = grids.vlm_token_positions(np.array([2, 3]), (3, 4), 6)
+  b, _ = grids.vlm_token_positions(np.array([2, 3]), (3, 4), 6, offset=1.0)
   np.testing.assert_allclose(np.asarray(b) - np.asarray(a), 1.0)
   # A VLM token whose footprint is exactly a 2 x 2 block of patches sits at the block's centre.
-  pos, _ = image_policy.vlm_token_positions(np.array([2, 2]), (4, 4), 4)
+  pos, _ = grids.vlm_token_positions(np.array([2, 2]), (4, 4), 4)
   np.testing.assert_allclose(np.asarray(pos), [[0.5, 0.5], [0.5, 2.5], [2.5, 0.5], [2.5, 2.5]])
-  tp, tv = image_policy.text_positions(np.array([3, 0]), 5)
+  tp, tv = grids.text_positions(np.array([3, 0]), 5)
   assert np.asarray(tp).tolist() == [[0, 1, 2, 0, 0], [0, 0, 0, 0, 0]]
   assert np.asarray(tv).tolist() == [[True] * 3 + [False] * 2, [False] * 5]

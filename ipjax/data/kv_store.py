@@ -47,6 +47,8 @@ FP8 = np.dtype(ml_dtypes.float8_e4m3fn)
 FP8_MAX = 448.0  # e4m3fn's largest finite value; beyond 464 a cast gives NaN (no infinities)
 KV_DTYPES = ("bf16", "fp8")
 ARRAYS = ("image_k", "image_v", "text_k", "text_v")
+# In a batch (ipjax/data/pipeline.py) and at the fusion (ipjax/model/iperceive.py) a stored array is named
+# "kv_" + its field name, beside the padding masks kv_image_mask / kv_text_mask and kv_image_grid.
 
 
 class KVError(KeyError):
@@ -117,7 +119,12 @@ def stored_nbytes(shape: tuple[int, ...], kv_dtype: str = "bf16") -> int:
 
 @dataclasses.dataclass
 class SampleKV:
-  """The VLM's keys and values for one sample (shapes in the module docstring)."""
+  """The VLM's keys and values for one sample (shapes in the module docstring): the one KV type from the
+  VLM (`ipjax.vlm.hf_kv.extract_kv`, `ipjax.vlm.qwen3vl_inputs.sample_kv`) through storage to the loader.
+
+  Arrays are bfloat16 (float input is rounded to it), unless `exact`: then float32 arrays are kept as given
+  (a VLM extraction for checks, `storage_bf16=False`). Writing always stores bfloat16 (or fp8).
+  """
 
   layers: tuple[int, ...]
   image_k: np.ndarray
@@ -125,11 +132,13 @@ class SampleKV:
   image_grid: np.ndarray
   text_k: np.ndarray
   text_v: np.ndarray
+  exact: bool = dataclasses.field(default=False, kw_only=True, compare=False)
 
   def __post_init__(self):
     self.layers = tuple(int(l) for l in self.layers)
     for name in ("image_k", "image_v", "text_k", "text_v"):
-      setattr(self, name, to_bf16(getattr(self, name)))
+      x = np.asarray(getattr(self, name))
+      setattr(self, name, x if self.exact and x.dtype == np.float32 else to_bf16(x))
     self.image_grid = np.asarray(self.image_grid, np.int32)
 
   @property
@@ -185,7 +194,7 @@ def _bits(a: np.ndarray) -> bytes:
 def stored_kv(kv: SampleKV, kv_dtype: str = "bf16") -> SampleKV:
   """What a KVStore returns for `kv` once written with `kv_dtype` (`kv` itself for bf16)."""
   if _check_kv_dtype(kv_dtype) == "bf16":
-    return kv
+    return dataclasses.replace(kv, **{n: to_bf16(getattr(kv, n)) for n in ARRAYS})
   return dataclasses.replace(kv, **{n: dequantise_fp8(*quantise_fp8(getattr(kv, n))) for n in ARRAYS})
 
 
@@ -195,7 +204,7 @@ def encode_kv(sample_id: str, kv: SampleKV, kv_dtype: str = "bf16") -> bytes:
           "image_shape": list(kv.image_k.shape), "text_shape": list(kv.text_k.shape),
           "image_grid": kv.image_grid.tolist()}
   if _check_kv_dtype(kv_dtype) == "bf16":  # byte for byte the records written before fp8 existed
-    return blob.pack(MAGIC, meta, {n: _bits(getattr(kv, n)) for n in ARRAYS})
+    return blob.pack(MAGIC, meta, {n: _bits(to_bf16(getattr(kv, n))) for n in ARRAYS})
   meta.update(format_version=FP8_FORMAT_VERSION, kv_dtype=kv_dtype)
   blobs = {}
   for n in ARRAYS:

@@ -1,5 +1,8 @@
 """The Grain input pipeline: the one loader the trainer and the evaluator use.
 
+Over 500 lines on purpose: the one loader, from a record to a device batch (resize, augmentation,
+normalisation, every head's target, padding, KV), kept together so the order of the steps is visible.
+
     loader = make_loader(config, split="train", host_index=jax.process_index(),
                          host_count=jax.process_count(), seed=0)
     batch = next(loader)            # dict of numpy arrays, leading batch axis
@@ -23,7 +26,7 @@ What it does, in order:
    camera and scene-scale normalisation, targets for every head, padding to `max_frames`, and the
    VLM KV when `load_kv`.
 
-Resize rule (VGGT's "crop" preprocessing, `ipjax.vlm.image_policy.geometric_view` is the same rule):
+Resize rule (VGGT's "crop" preprocessing, `ipjax.grids.resize_rule`, one definition for every user):
 a stored H x W frame becomes `image_width` wide and `round(H * image_width / W / patch_size) *
 patch_size` high (Python rounding), and a height above `max_height` (default: `image_width`) is
 centre-cropped to it. 1296x968, 1024x768, 640x480 -> 518x392; 128x96 -> 518x392; portrait 768x1024
@@ -67,8 +70,9 @@ H x W the resized size; padded observed frames sit after the valid ones and are 
   source, index       int32 [B]               which source directory and sample index
   sample_id           str [B]                 host-only (drop before device_put: `device_batch`)
   instruction         str [B]                 host-only: Sample.instruction_json()
- with vlm_path set (post-training, the VLM in the step): its processed inputs, `vlm_*` keys, shapes in
- ipjax/vlm/inloop.py (prompt tokens, M-RoPE positions, patch rows, token layout)
+ with sample_inputs set (post-training, the VLM in the step): whatever it returns per sample, e.g. the VLM's
+ processed inputs (`vlm_*` keys, `ipjax.vlm.inloop.LoaderInputs`: prompt tokens, M-RoPE positions, patch
+ rows, token layout)
  with load_kv=True (L fused VLM layers, Ti = max_image_tokens, Tt = max_text_tokens):
   kv_image_k, kv_image_v  bfloat16 [B, L, S, Ti, kv_heads, head_dim]
   kv_image_mask       bool [B, S, Ti]         valid image tokens (row-major h x w grid)
@@ -88,13 +92,14 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import cv2
 import numpy as np
 
 from ipjax import geometry
+from ipjax.grids import MAX_TEXT_TOKENS, VLM_MAX_TOKENS, resize_rule, source_window
 from ipjax.data import records
 from ipjax.data.kv_store import BF16, KVError, KVStore, SampleKV
 from ipjax.data.schema import MAX_CONTEXT, Sample, SampleError
@@ -137,22 +142,19 @@ class DataConfig:
   world_points: bool = False
   load_kv: bool = False
   kv_layers: tuple[int, ...] | None = None  # expected VLM layers (checked when given)
-  max_image_tokens: int = 256
-  max_text_tokens: int = 64
+  max_image_tokens: int = VLM_MAX_TOKENS
+  max_text_tokens: int = MAX_TEXT_TOKENS
   on_error: str = "raise"  # or "skip"
   max_skips: int = 16  # per slot, before giving up
   # A sample with more observed frames than max_frames: "error", or "subsample" its context frames
   # (random ones in order when training, evenly spaced otherwise; the KV frames follow, an approximation
   # since the VLM saw all of them).
   extra_frames: str = "error"
-  # The VLM in the loop (post-training): a local HF Qwen3-VL folder whose processor prepares each sample's
-  # VLM inputs (`vlm_*` keys, ipjax/vlm/inloop.py; Ti = max_image_tokens, Tt = max_text_tokens) in place
-  # of stored KV. None: no VLM inputs.
-  vlm_path: str | None = None
-  vlm_max_tokens: int = 256  # the VLM image policy (as `ipjax.precompute --max-vlm-tokens`)
-  vlm_min_tokens: int = 64
-  vlm_max_seq_len: int = 0  # 0: S * (Ti + 2) + Tt + 16
-  vlm_prompt_order: str = "frames_first"  # ipjax.vlm.hf_kv.PROMPT_ORDERS
+  # Extra per-sample inputs computed in the workers from the sample as the model sees it (its kept observed
+  # frames at their stored resolution, unaugmented): the VLM in the loop (post-training) passes
+  # `ipjax.vlm.inloop.LoaderInputs`, the VLM's processed inputs in place of stored KV. It must be picklable
+  # and raise SampleError for a bad sample. The loader does not import the VLM: the caller brings it.
+  sample_inputs: Callable[[Sample, "DataConfig"], dict[str, np.ndarray]] | None = None
 
   def __post_init__(self):
     if not self.sources:
@@ -171,18 +173,8 @@ class DataConfig:
       raise ValueError(f"image_dtype must be 'uint8' or 'float32', got {self.image_dtype!r}")
     if self.load_kv and any(s.kv is None for s in self.sources):
       raise ValueError("load_kv needs a kv directory for every source")
-    if self.load_kv and self.vlm_path:
-      raise ValueError("load_kv (stored KV) and vlm_path (the VLM's inputs) exclude each other")
-
-  def vlm_spec(self):
-    """The fixed sizes of the VLM inputs (ipjax.vlm.inloop.VLMInputSpec), or None without vlm_path."""
-    if not self.vlm_path:
-      return None
-    from ipjax.vlm.inloop import VLMInputSpec
-    return VLMInputSpec(path=self.vlm_path, max_frames=self.max_frames,
-                        max_image_tokens=self.max_image_tokens, max_text_tokens=self.max_text_tokens,
-                        max_tokens=self.vlm_max_tokens, min_tokens=self.vlm_min_tokens,
-                        max_seq_len=self.vlm_max_seq_len, prompt_order=self.vlm_prompt_order)
+    if self.load_kv and self.sample_inputs is not None:
+      raise ValueError("load_kv (stored KV) and sample_inputs (the VLM's inputs) exclude each other")
 
   @classmethod
   def from_any(cls, config) -> "DataConfig":
@@ -207,34 +199,6 @@ class DataConfig:
 
 
 # ---------------------------------------------------------------------------------------------- resizing
-
-def resize_rule(height: int, width: int, image_width: int = 518, patch_size: int = 14,
-                max_height: int | None = None) -> tuple[int, int]:
-  """(out_h, out_w): width -> image_width, height rounded to a patch_size multiple, at most max_height."""
-  if height < 1 or width < 1:
-    raise ValueError(f"empty frame {height}x{width}")
-  max_height = image_width if max_height is None else max_height
-  new_h = max(patch_size, round(height * (image_width / width) / patch_size) * patch_size)
-  return min(new_h, max_height), image_width
-
-
-def source_window(height: int, width: int, out_hw: tuple[int, int], zoom: float = 1.0
-                  ) -> tuple[int, int, int, int]:
-  """Integer pixel window (y0, x0, y1, x1) of the stored frame that becomes the out_hw view.
-
-  The rule scales the width to out_w; the rows kept are the centred ones that fill out_h at that
-  scale (all of them unless the frame is taller than the rule allows); `zoom` < 1 keeps a centred
-  fraction of that window.
-  """
-  out_h, out_w = out_hw
-  rows = height * min(1.0, (out_h / out_w) / (height / width))  # rows that cover out_h at the width's scale
-  win_w, win_h = width * zoom, rows * zoom
-  x0 = int(round((width - win_w) / 2))
-  y0 = int(round((height - win_h) / 2))
-  x1 = width - x0 if zoom == 1.0 else x0 + max(1, int(round(win_w)))
-  y1 = min(height, y0 + max(1, int(round(win_h))))
-  return y0, x0, y1, x1
-
 
 def _resize(img: np.ndarray, out_hw: tuple[int, int], nearest: bool) -> np.ndarray:
   h, w = img.shape[:2]
@@ -403,27 +367,9 @@ def prepare(sample: Sample, cfg: DataConfig, rng: np.random.Generator, train: bo
   ex["instruction"] = np.str_(sample.instruction_json())
   if cfg.load_kv:
     ex.update(_pad_kv(sid, kv, n_obs, cfg))
-  if cfg.vlm_path:
-    ex.update(_vlm_inputs(sample, cfg))
+  if cfg.sample_inputs is not None:
+    ex.update(cfg.sample_inputs(sample, cfg))
   return ex
-
-
-def _vlm_inputs(sample: Sample, cfg: DataConfig) -> dict[str, np.ndarray]:
-  """The VLM's inputs for the (kept) observed frames at their stored resolution, unaugmented, and the
-  instruction: what the precompute job would feed it."""
-  from ipjax.vlm import inloop
-  spec = cfg.vlm_spec()
-  instruction = sample.instruction_json()
-  why = inloop.check_instruction(spec, instruction)
-  if why:
-    raise SampleError(sample.sample_id, "instruction", why)
-  try:
-    return inloop.sample_inputs(sample.observed_images(), instruction, spec)
-  except (ValueError, KeyError) as e:
-    from ipjax.vlm.hf_kv import PolicyMismatch
-    if isinstance(e, PolicyMismatch):  # a setup error, not this sample's
-      raise
-    raise SampleError(sample.sample_id, "images", f"VLM inputs: {e}") from None
 
 
 def kept_observed(num_observed: int, max_observed: int, rng: np.random.Generator | None) -> np.ndarray:

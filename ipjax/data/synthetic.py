@@ -385,46 +385,47 @@ def main(argv=None) -> int:
     return 2
 
   try:
-    os.makedirs(a.out, exist_ok=True)
-    return _generate(a, cfg)
+    generate(a.out, a.scenes, cfg, seed=a.seed, val_frac=a.val_frac, test_frac=a.test_frac,
+             scenes_per_shard=a.scenes_per_shard, image_format=a.image_format, workers=a.workers)
   except OSError as e:
     print(f"error: {e}", file=sys.stderr)
     return 1
-
-
-def _generate(a: argparse.Namespace, cfg: SynthConfig) -> int:
-  from tqdm import tqdm
-
-  by_split: dict[str, list[int]] = {}
-  for i in range(a.scenes):
-    by_split.setdefault(split_of(i, a.scenes, a.val_frac, a.test_frac), []).append(i)
-  tasks, chunk = [], 0
-  for split, idx in by_split.items():
-    for k in range(0, len(idx), a.scenes_per_shard):
-      tasks.append((a.out, split, chunk, idx[k:k + a.scenes_per_shard], a.seed, cfg, a.image_format))
-      chunk += 1
-  t0 = time.time()
-  total = 0
-  with tqdm(total=a.scenes, unit="scene", desc="synthetic") as bar:
-    if a.workers == 1:
-      results = map(_run_chunk, tasks)
-      for split, scenes, n in results:
-        total += max(n, 0)
-        bar.update(scenes)
-    else:
-      with mp.get_context("spawn").Pool(min(a.workers, len(tasks))) as pool:
-        for split, scenes, n in pool.imap_unordered(_run_chunk, tasks):
-          total += max(n, 0)
-          bar.update(scenes)
-  manifest = records.write_manifest(
-      a.out, GENERATOR, GENERATOR_VERSION,
-      extra={"scenes_dir": SCENES_DIR, "seed": a.seed,
-             "config": {**dataclasses.asdict(cfg), "val_frac": a.val_frac, "test_frac": a.test_frac}})
-  counts = ", ".join(f"{s} {v['num_samples']}" for s, v in manifest["splits"].items())
-  print(f"wrote {manifest['num_samples']} samples ({counts}) from {a.scenes} scenes to {a.out} "
-        f"in {time.time() - t0:.1f} s")
   return 0
 
+
+def generate(out: str, scenes: int, cfg: SynthConfig = SynthConfig(), *, seed: int = 0, val_frac: float = 0.1,
+             test_frac: float = 0.1, scenes_per_shard: int = 16, image_format: str = "png",
+             workers: int = 1) -> dict:
+  """Writes `scenes` scenes' samples, their scene files and the manifest into `out`; returns the manifest.
+  What `python -m ipjax.data.synthetic` runs."""
+  from tqdm import tqdm
+
+  os.makedirs(out, exist_ok=True)
+  by_split: dict[str, list[int]] = {}
+  for i in range(scenes):
+    by_split.setdefault(split_of(i, scenes, val_frac, test_frac), []).append(i)
+  tasks, chunk = [], 0
+  for split, idx in by_split.items():
+    for k in range(0, len(idx), scenes_per_shard):
+      tasks.append((out, split, chunk, idx[k:k + scenes_per_shard], seed, cfg, image_format))
+      chunk += 1
+  t0 = time.time()
+  with tqdm(total=scenes, unit="scene", desc="synthetic") as bar:
+    if workers == 1:
+      for _split, n_scenes, _n in map(_run_chunk, tasks):
+        bar.update(n_scenes)
+    else:
+      with mp.get_context("spawn").Pool(min(workers, len(tasks))) as pool:
+        for _split, n_scenes, _n in pool.imap_unordered(_run_chunk, tasks):
+          bar.update(n_scenes)
+  manifest = records.write_manifest(
+      out, GENERATOR, GENERATOR_VERSION,
+      extra={"scenes_dir": SCENES_DIR, "seed": seed,
+             "config": {**dataclasses.asdict(cfg), "val_frac": val_frac, "test_frac": test_frac}})
+  counts = ", ".join(f"{s} {v['num_samples']}" for s, v in manifest["splits"].items())
+  print(f"wrote {manifest['num_samples']} samples ({counts}) from {scenes} scenes to {out} "
+        f"in {time.time() - t0:.1f} s")
+  return manifest
 
 if __name__ == "__main__":
   sys.exit(main())

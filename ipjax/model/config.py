@@ -10,6 +10,10 @@ import dataclasses
 import typing
 from collections.abc import Mapping
 
+# Qwen3-VL-4B decoder layers whose KV the fusion reads (paper section 4.2); the KV precompute, the VLM
+# in the loop and the configs all default to these.
+FUSED_VLM_LAYERS = (8, 15, 23, 35)
+
 
 @dataclasses.dataclass(frozen=True)
 class GeometryConfig:
@@ -96,7 +100,7 @@ class IPerceiveConfig:
   semantic_pool: int = 1
   # Fusion: geometric layer fusion_layers[j] reads the KV of VLM layer vlm_layers[j].
   fusion_layers: tuple[int, ...] = (0, 5, 12, 18)
-  vlm_layers: tuple[int, ...] = (8, 15, 23, 35)
+  vlm_layers: tuple[int, ...] = FUSED_VLM_LAYERS
   vlm_kv_heads: int = 8
   vlm_head_dim: int = 128
   fusion_query_heads: int | None = None  # None: one query head per KV head; a multiple of kv heads for GQA

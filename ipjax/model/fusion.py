@@ -8,7 +8,7 @@ k_norm, before its rotary embedding). Each query head is RMS-normalised like the
 so query and key scales match. Positions:
 
 - observed frames: 2D rotary on queries and keys, both in the shared patch-grid frame (semantic token
-  at its cell centre, VLM token mapped by `ipjax.vlm.image_policy.vlm_token_positions`);
+  at its cell centre, VLM token mapped by `ipjax.grids.vlm_token_positions`);
 - target frame: 1D rotary on the instruction keys only (the queries have no sequence position).
 
 Padded KV tokens are masked, and a query row with no valid key gets a zero update.

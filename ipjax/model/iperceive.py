@@ -17,11 +17,12 @@ Inputs (shapes static under jit):
   images      [B, S, H, W, 3] float in [0, 1], observed frames only (the target image never enters)
   frame_mask  [B, S] bool, True for real frames (frame 0 is always real)
   kv          dict (or None: no fusion, the geometric pathway alone) with
-    image_k, image_v  [B, L, S, T_img, kv_heads, head_dim]   L = len(vlm_layers), in their order
-    image_valid       [B, S, T_img] bool
-    image_grid        [B, S, 2] int (VLM token grid h, w) or image_pos [B, S, T_img, 2] (patch-grid frame)
-    text_k, text_v    [B, L, T_txt, kv_heads, head_dim]
-    text_valid        [B, T_txt] bool
+    kv_image_k, kv_image_v  [B, L, S, T_img, kv_heads, head_dim]   L = len(vlm_layers), in their order
+    kv_image_mask           [B, S, T_img] bool
+    kv_image_grid           [B, S, 2] int (VLM token grid h, w) or kv_image_pos [B, S, T_img, 2] (patch-grid frame)
+    kv_text_k, kv_text_v    [B, L, T_txt, kv_heads, head_dim]
+    kv_text_mask            [B, T_txt] bool
+  (the loader's batch keys `ipjax.model.inputs.KV_KEYS`: a stored array's field name with "kv_" before it)
 Outputs: everything per frame over the S + 1 frames (target last), see `IPerceive.__call__`.
 """
 
@@ -42,7 +43,7 @@ from ipjax.model.fusion import CrossFusion, LinearFusion
 from ipjax.model.layers import Mlp
 from ipjax.model.rope import patch_positions
 from ipjax.model.semantic_heads import GroundingHead, MaskHead
-from ipjax.vlm.image_policy import vlm_token_positions
+from ipjax.grids import vlm_token_positions
 
 Array = jax.Array
 
@@ -216,14 +217,14 @@ class IPerceive(nnx.Module):
     ns = int(np.prod(semantic_grid(h, w, pool)))
     sem = slice(g.patch_start_idx, g.patch_start_idx + ns)
     q_pos = jnp.asarray(semantic_positions(h, w, pool), jnp.float32)
-    b = kv["image_k"].shape[0]
-    t_img, t_txt = kv["image_k"].shape[3], kv["text_k"].shape[2]
-    if "image_pos" in kv:
-      img_pos = jnp.asarray(kv["image_pos"], jnp.float32)
+    b = kv["kv_image_k"].shape[0]
+    t_img, t_txt = kv["kv_image_k"].shape[3], kv["kv_text_k"].shape[2]
+    if "kv_image_pos" in kv:
+      img_pos = jnp.asarray(kv["kv_image_pos"], jnp.float32)
     else:
-      img_pos, _ = vlm_token_positions(kv["image_grid"], (h, w), t_img)
+      img_pos, _ = vlm_token_positions(kv["kv_image_grid"], (h, w), t_img)
     img_pos = img_pos.reshape(b * s, t_img, 2)
-    img_valid = kv["image_valid"].reshape(b * s, t_img)
+    img_valid = kv["kv_image_mask"].reshape(b * s, t_img)
     txt_pos = jnp.broadcast_to(jnp.arange(t_txt, dtype=jnp.float32), (b, t_txt))
     slots = np.full((g.depth,), -1, np.int32)
     slots[list(cfg.fusion_layers)] = np.arange(len(cfg.fusion_layers))
@@ -234,14 +235,14 @@ class IPerceive(nnx.Module):
       layer = nnx.merge(fusion_def, jax.tree.map(lambda a: a[j], fusion_state))
       take = lambda a: jax.lax.dynamic_index_in_dim(a, j, axis=1, keepdims=False)
       obs = x[:, :s, sem].reshape(b * s, ns, -1)
-      obs = layer(obs, take(kv["image_k"]).reshape(b * s, t_img, *kv["image_k"].shape[-2:]),
-                  take(kv["image_v"]).reshape(b * s, t_img, *kv["image_v"].shape[-2:]), img_valid, q_pos, img_pos)
-      text_k, text_v = take(kv["text_k"]), take(kv["text_v"])
+      obs = layer(obs, take(kv["kv_image_k"]).reshape(b * s, t_img, *kv["kv_image_k"].shape[-2:]),
+                  take(kv["kv_image_v"]).reshape(b * s, t_img, *kv["kv_image_v"].shape[-2:]), img_valid, q_pos, img_pos)
+      text_k, text_v = take(kv["kv_text_k"]), take(kv["kv_text_v"])
       if cfg.observed_read_text:  # the same instruction read as the target's, per observed frame
         per_frame = lambda a: jnp.repeat(a, s, axis=0)
-        obs = layer(obs, per_frame(text_k), per_frame(text_v), per_frame(kv["text_valid"]), None,
+        obs = layer(obs, per_frame(text_k), per_frame(text_v), per_frame(kv["kv_text_mask"]), None,
                     per_frame(txt_pos))
-      tgt = layer(x[:, s, sem], text_k, text_v, kv["text_valid"], None, txt_pos)
+      tgt = layer(x[:, s, sem], text_k, text_v, kv["kv_text_mask"], None, txt_pos)
       semantic = jnp.concatenate([obs.reshape(b, s, ns, -1), tgt[:, None]], axis=1)
       return x.at[:, :, sem].set(semantic.astype(x.dtype))
 

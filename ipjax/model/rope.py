@@ -50,7 +50,8 @@ def rope_tables_1d(positions, head_dim: int, base: float) -> tuple[Array, Array]
   return jnp.cos(angles), jnp.sin(angles)
 
 
-def _rotate_half(x: Array) -> Array:
+def rotate_half(x: Array) -> Array:
+  """[..., D] -> [..., D]: (a, b) -> (-b, a) on the two halves, the rotate-half form of RoPE (VGGT, Qwen)."""
   a, b = jnp.split(x, 2, axis=-1)
   return jnp.concatenate([-b, a], axis=-1)
 
@@ -62,7 +63,7 @@ def _tables_for(x: Array, cos: Array, sin: Array) -> tuple[Array, Array]:
 def apply_rope_1d(x: Array, cos: Array, sin: Array) -> Array:
   """Rotate `x [B, T, H, D]` by 1D tables `[..., T, D]`, in x's dtype."""
   cos, sin = _tables_for(x, cos, sin)
-  return x * cos + _rotate_half(x) * sin
+  return x * cos + rotate_half(x) * sin
 
 
 def apply_rope_2d(x: Array, cos: Array, sin: Array) -> Array:
@@ -71,4 +72,4 @@ def apply_rope_2d(x: Array, cos: Array, sin: Array) -> Array:
   xy, xx = jnp.split(x, 2, axis=-1)
   cy, cx = jnp.split(cos, 2, axis=-1)
   sy, sx = jnp.split(sin, 2, axis=-1)
-  return jnp.concatenate([xy * cy + _rotate_half(xy) * sy, xx * cx + _rotate_half(xx) * sx], axis=-1)
+  return jnp.concatenate([xy * cy + rotate_half(xy) * sy, xx * cx + rotate_half(xx) * sx], axis=-1)

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from ipjax.grids import patch_centres
 from ipjax.model.layers import layer_norm
 
 Array = jax.Array
@@ -21,8 +22,7 @@ def soft_argmax(logits: Array, patch: int) -> Array:
   h, w = logits.shape[-2:]
   probs = jax.nn.softmax(logits.reshape(logits.shape[:-2] + (h * w,)).astype(jnp.float32), axis=-1)
   probs = probs.reshape(logits.shape)
-  xs = (jnp.arange(w, dtype=jnp.float32) + 0.5) * patch
-  ys = (jnp.arange(h, dtype=jnp.float32) + 0.5) * patch
+  xs, ys = patch_centres(w, patch), patch_centres(h, patch)
   return jnp.stack([(probs.sum(-2) * xs).sum(-1), (probs.sum(-1) * ys).sum(-1)], axis=-1)
 
 

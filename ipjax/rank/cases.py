@@ -126,8 +126,7 @@ def prepare(eval_dirs: list[str], out_dir: str, only: list[str] | None = None, l
 
   from ipjax import metrics
   from ipjax.data import records
-  from ipjax.data.render import render
-  from ipjax.data.synthetic import load_scene
+  from ipjax.data.ingest.fuse import load_scene, render_view  # synthetic scenes and ingested scans alike
   methods = find_methods(eval_dirs, only)
   data_dir, split = data_of(methods)
   rows = {m.key: read_rows(m) for m in methods}
@@ -169,7 +168,7 @@ def prepare(eval_dirs: list[str], out_dir: str, only: list[str] | None = None, l
       scene, grid = grids[sample.scene_id]
       rgb = np.zeros(sample.frame_size + (3,), np.uint8)
       if np.all(np.isfinite(c2w)) and grid.feasible(c2w[:3, 3], reachable_from=sample.cam_to_world[0][:3, 3]):
-        rgb = render(scene, c2w, sample.intrinsics[-1], sample.frame_size).rgb
+        rgb = render_view(scene, c2w, sample.intrinsics[-1], sample.frame_size).rgb
       write_png(path, rgb)
     rel = lambda name: os.path.join(safe_name(sid), f"{name}.png")  # noqa: E731
     cases.append(RankCase(n, sid, sample.instruction["text"], rel("start"),

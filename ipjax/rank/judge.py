@@ -5,12 +5,13 @@ candidates A, B, ... in a shuffled order (`cases.shuffled`, seeded by `--seed`, 
 id, recorded), and must answer with a complete ranking as JSON. The paper aggregates three shuffled
 runs per case (`--runs 3`); ranks are averaged per case, then over cases (`ipjax.rank.stats`).
 
-The endpoint is any OpenAI-compatible chat-completions server (vLLM, Ollama, SGLang, a hosted API):
-`--endpoint http://127.0.0.1:8000/v1` posts to `.../v1/chat/completions`; images go inline as PNG data
-URLs. The answer is parsed strictly: one JSON object `{"ranking": [...]}` (a Markdown code fence around
-it is allowed) whose list is a permutation of exactly the candidate labels. A malformed answer, an HTTP
-error, a refused connection or a timeout is retried (`--retries` more times, with a doubling pause);
-an HTTP 4xx other than 408/429 is not (the request itself is wrong). A case's run that still fails is
+The endpoint is any OpenAI-compatible chat-completions server (vLLM, Ollama, SGLang, a hosted API),
+reached through the shared client `ipjax.chat`: `--endpoint http://127.0.0.1:8000/v1` posts to
+`.../v1/chat/completions`; images go inline as PNG data URLs. The answer is parsed strictly: one JSON
+object `{"ranking": [...]}` (a Markdown code fence around it is allowed) whose list is a permutation
+of exactly the candidate labels. A malformed answer, an HTTP error, a refused connection or a timeout
+is retried (`--retries` more times, with a doubling pause); an HTTP 4xx other than 408/429 is not (the
+request itself is wrong). A case's run that still fails is
 recorded as missing with the reason, never guessed. Valid answers are cached under
 OUT/judge/cache/<sha256 of the request body>.json, so a rerun (or a run interrupted and restarted)
 sends only what is not answered yet; the body holds the images, so re-rendered views are asked again.
@@ -21,19 +22,12 @@ label and by method, the ranks, or the reason it is missing) and the summary (`s
 
 from __future__ import annotations
 
-import base64
 import dataclasses
-import hashlib
-import http.client
 import json
 import os
-import re
-import socket
-import time
-import urllib.error
-import urllib.request
-from concurrent.futures import ThreadPoolExecutor
 
+from ipjax import chat
+from ipjax.chat import Unanswered  # the judge's parse errors are the shared client's
 from ipjax.rank import cases as C
 from ipjax.rank import stats
 
@@ -72,57 +66,25 @@ class JudgeConfig:
   workers: int = 4
 
 
-class Unanswered(Exception):
-  """One attempt got no usable ranking; `retry` says whether another attempt may succeed."""
-
-  def __init__(self, reason: str, retry: bool = True):
-    super().__init__(reason)
-    self.reason, self.retry = reason, retry
-
-
-def chat_url(endpoint: str) -> str:
-  url = endpoint.rstrip("/")
-  return url if url.endswith("/chat/completions") else url + "/chat/completions"
-
-
-def data_url(path: str) -> str:
-  with open(path, "rb") as f:
-    return "data:image/png;base64," + base64.b64encode(f.read()).decode()
-
-
 def request_body(case: C.RankCase, order: dict[str, str], views_dir: str, cfg: JudgeConfig) -> dict:
   """The chat-completions request of one case in one order ({label: method key})."""
   labels = list(order)
   text = JUDGE_PROMPT.format(instruction=case.instruction, labels=", ".join(labels), n=len(labels),
                              example=", ".join(f'"{lab}"' for lab in labels))
+  start = chat.file_data_url(os.path.join(views_dir, case.start))
   content = [{"type": "text", "text": text}, {"type": "text", "text": "START view:"},
-             {"type": "image_url", "image_url": {"url": data_url(os.path.join(views_dir, case.start))}}]
+             {"type": "image_url", "image_url": {"url": start}}]
   for lab, key in order.items():
     content += [{"type": "text", "text": f"Candidate {lab}:"},
                 {"type": "image_url",
-                 "image_url": {"url": data_url(os.path.join(views_dir, case.candidates[key]))}}]
+                 "image_url": {"url": chat.file_data_url(os.path.join(views_dir, case.candidates[key]))}}]
   return {"model": cfg.model, "temperature": cfg.temperature, "max_tokens": cfg.max_tokens,
           "messages": [{"role": "system", "content": SYSTEM_PROMPT}, {"role": "user", "content": content}]}
 
 
-def request_key(body: dict) -> str:
-  return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
-
-
-FENCE = re.compile(r"^```(?:json)?\s*(.*?)\s*```$", re.S)
-
-
 def parse_ranking(content: str, labels: list[str]) -> list[str]:
   """The ranking (labels, best first) in a judge's answer; raises Unanswered on anything else."""
-  text = content.strip()
-  m = FENCE.match(text)
-  if m:
-    text = m.group(1)
-  try:
-    doc = json.loads(text)
-  except json.JSONDecodeError:
-    raise Unanswered(f"answer is not JSON: {content[:80]!r}") from None
-  ranking = doc.get("ranking") if isinstance(doc, dict) else None
+  ranking = chat.json_object(content).get("ranking")
   if not isinstance(ranking, list) or not all(isinstance(x, str) for x in ranking):
     raise Unanswered(f"answer has no list of labels under 'ranking': {content[:80]!r}")
   if sorted(ranking) != sorted(labels):
@@ -130,85 +92,37 @@ def parse_ranking(content: str, labels: list[str]) -> list[str]:
   return ranking
 
 
-def post(url: str, body: dict, cfg: JudgeConfig) -> str:
-  """One chat-completions call; the answer's text."""
-  headers = {"Content-Type": "application/json"}
-  if cfg.api_key:
-    headers["Authorization"] = f"Bearer {cfg.api_key}"
-  req = urllib.request.Request(url, data=json.dumps(body).encode(), headers=headers, method="POST")
-  try:
-    with urllib.request.urlopen(req, timeout=cfg.timeout_s) as resp:
-      doc = json.loads(resp.read())
-  except urllib.error.HTTPError as e:
-    raise Unanswered(f"HTTP {e.code} from {url}", retry=e.code >= 500 or e.code in (408, 429)) from None
-  except (socket.timeout, TimeoutError):
-    raise Unanswered(f"no answer from {url} within {cfg.timeout_s:g} s") from None
-  except urllib.error.URLError as e:
-    raise Unanswered(f"cannot reach {url}: {e.reason}") from None
-  except (OSError, http.client.HTTPException) as e:  # a dropped connection, a garbled reply
-    raise Unanswered(f"{url}: {type(e).__name__}: {e}") from None
-  except json.JSONDecodeError:
-    raise Unanswered(f"{url} answered with something that is not JSON") from None
-  try:
-    content = doc["choices"][0]["message"]["content"]
-  except (KeyError, IndexError, TypeError):
-    raise Unanswered(f"{url} answered without choices[0].message.content") from None
-  if not isinstance(content, str):
-    raise Unanswered("the answer's content is not text")
-  return content
+def client(cfg: JudgeConfig, cache_dir: str) -> chat.ChatClient:
+  return chat.ChatClient(cfg.endpoint, cfg.model, cfg.api_key, cfg.timeout_s, cfg.retries, cfg.backoff_s,
+                         cache_dir)
 
 
-def ask(case: C.RankCase, run: int, keys: list[str], views_dir: str, cache_dir: str,
+def ask(case: C.RankCase, run: int, keys: list[str], views_dir: str, judge: chat.ChatClient,
         cfg: JudgeConfig) -> dict:
   """One case in one shuffled run: from the cache, or asked (with retries); the answers.jsonl row."""
   order = C.shuffled(keys, cfg.seed, "judge", run, case.sample_id)
   labels = list(order)
-  body = request_body(case, order, views_dir, cfg)
-  key = request_key(body)
+  answer = judge.ask(request_body(case, order, views_dir, cfg), lambda text: parse_ranking(text, labels))
   row = {"sample_id": case.sample_id, "case": case.index, "run": run, "seed": cfg.seed, "order": order,
-         "request": key}
-  cached = os.path.join(cache_dir, key + ".json")
-  if os.path.isfile(cached):
-    try:
-      with open(cached) as f:
-        content = json.load(f)["content"]
-      return {**row, **C.unshuffle(parse_ranking(content, labels), order), "content": content, "attempts": 0,
-              "cached": True}
-    except (OSError, KeyError, json.JSONDecodeError, Unanswered):
-      pass  # a damaged cache entry: ask again
-  reasons = []
-  for attempt in range(1, cfg.retries + 2):
-    try:
-      content = post(chat_url(cfg.endpoint), body, cfg)
-      ranking = parse_ranking(content, labels)
-    except Unanswered as e:
-      reasons.append(e.reason)
-      if not e.retry or attempt == cfg.retries + 1:
-        break
-      time.sleep(cfg.backoff_s * 2 ** (attempt - 1))
-      continue
-    tmp = cached + f".{os.getpid()}.tmp"
-    with open(tmp, "w") as f:
-      json.dump({"content": content, "model": cfg.model}, f)
-    os.replace(tmp, cached)
-    return {**row, **C.unshuffle(ranking, order), "content": content, "attempts": attempt, "cached": False}
-  return {**row, "missing": True, "reasons": reasons, "attempts": len(reasons), "cached": False}
+         "request": answer.key}
+  if not answer.ok:
+    return {**row, "missing": True, "reasons": answer.reasons, "attempts": answer.attempts, "cached": False}
+  return {**row, **C.unshuffle(answer.value, order), "content": answer.content, "attempts": answer.attempts,
+          "cached": answer.cached}
 
 
 def run(out_dir: str, methods: list[C.Method], cases: list[C.RankCase], cfg: JudgeConfig,
         progress: bool = True) -> dict:
   """Every case x run asked (or read from the cache); answers.jsonl and the summary written; the summary."""
-  from tqdm import tqdm
   folder = os.path.join(out_dir, JUDGE_DIR)
   cache_dir = os.path.join(folder, "cache")
   os.makedirs(cache_dir, exist_ok=True)
   views_dir = os.path.join(out_dir, C.VIEWS_DIR)
   keys = [m.key for m in methods]
+  judge = client(cfg, cache_dir)
   jobs = [(c, r) for c in cases for r in range(cfg.runs)]
-  with ThreadPoolExecutor(max(1, cfg.workers)) as pool:
-    futures = [pool.submit(ask, c, r, keys, views_dir, cache_dir, cfg) for c, r in jobs]
-    rows = [f.result() for f in tqdm(futures, desc="judge", unit="ranking", disable=not progress,
-                                     dynamic_ncols=True)]
+  rows = chat.map_ordered(lambda job: ask(*job, keys, views_dir, judge, cfg), jobs, cfg.workers, "judge",
+                          "ranking", progress)
   with open(os.path.join(folder, "answers.jsonl"), "w") as f:
     for row in rows:
       f.write(json.dumps(row) + "\n")

@@ -13,12 +13,12 @@ Which folder is which (`folder_kind`): a converted VLM (`python -m convert.qwen3
 post-training run's WORKDIR/vlm) is an Orbax parameter checkpoint with `hf_config.json` beside it and no
 `config.json`; a Hugging Face folder has `config.json` and safetensors. Without `--vlm-backend` a
 converted folder runs on flax and an HF folder on torch (what it did before). `flax` also takes an HF
-folder (its safetensors imported by `convert.qwen3vl.import_hf`, no torch); `torch` needs an HF folder.
+folder (its safetensors imported by `ipjax.vlm.hf_checkpoint.import_hf`, no torch); `torch` needs an HF folder.
 
 A converted folder's tokenizer and image-processor files (`processor.PROCESSOR_FILES`) are its own (the
 converter copies them), else those of the HF folder it was made from (`conversion_report.json`'s
 `source`, a post-training run's `lora.json` `base`). A post-training `vlm/` holds LoRA adapters beside
-the base weights: they are merged at load (W + alpha / rank * A B, `convert.qwen3vl.merge_adapters`), as
+the base weights: they are merged at load (W + alpha / rank * A B, `ipjax.vlm.hf_checkpoint.merge_adapters`), as
 its `vlm_hf/` export is.
 
 What the VLM sees is what the torch backend gives it: the prompt of `prompt.build_prompt` over all
@@ -40,6 +40,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from ipjax.grids import VLM_MAX_TOKENS, VLM_MIN_TOKENS
 from ipjax.vlm.prompt import VLMError
 
 BACKENDS = ("flax", "torch")
@@ -148,8 +149,8 @@ def read_config(path: str):
 
 def load_params(path: str) -> dict[tuple[str, ...], np.ndarray]:
   """The base VLM's parameters {path: float32 array} of a folder of either kind, LoRA adapters merged."""
-  from convert.mapping import ConversionError
-  from convert.qwen3vl import import_hf, merge_adapters
+  from ipjax.weights.mapping import ConversionError
+  from ipjax.vlm.hf_checkpoint import import_hf, merge_adapters
   if folder_kind(path) == "hf":
     try:
       return import_hf(path)[0]
@@ -175,7 +176,7 @@ def load_params(path: str) -> dict[tuple[str, ...], np.ndarray]:
     raise VLMError(f"--vlm {path}: {e}") from None
 
 
-def load(path: str, layers: Sequence[int], max_tokens: int = 256, min_tokens: int = 64,
+def load(path: str, layers: Sequence[int], max_tokens: int = VLM_MAX_TOKENS, min_tokens: int = VLM_MIN_TOKENS,
          dtype: str = "fp32") -> FlaxVLM:
   """A VLM folder of either kind as a Flax Qwen3-VL returning the KV of `layers`, with its processing.
 

@@ -1,5 +1,8 @@
 """The semantics stand-in: the tiny Qwen3-VL pre-trained on the built-in synthetic scenes to ground the target.
 
+Over 500 lines on purpose: the stand-in's whole recipe (answers, training inputs, losses, training,
+decoding, scoring, the KV probe and the report), one job a reader follows top to bottom.
+
     python -m ipjax.vlm.grounding --config configs/vlm_standin.py:tiny --data data/synthetic_tiny --out DIR
 
 The tiny random Qwen3-VL (`ipjax.vlm.tiny`) gives the I-Perceive model keys and values that carry no
@@ -458,7 +461,7 @@ def init_params(base: str, kv_layers: Sequence[int] = (8, 35)) -> tuple[object, 
   """(ModuleDef of the Flax Qwen3-VL returning the KV of `kv_layers`, its {dotted path: float32} params
   imported from the HF folder `base`, the folder's config.json dict)."""
   # convert/ sits above ipjax; the HF <-> Flax renames live there (as for post-training's export).
-  from convert.qwen3vl import import_hf
+  from ipjax.vlm.hf_checkpoint import import_hf
 
   from ipjax.params import ModuleDef, dotted
   from ipjax.vlm.qwen3vl import Qwen3VL
@@ -713,7 +716,7 @@ def probe_accuracy(x: np.ndarray, y: np.ndarray, groups: Sequence[str], folds: i
 def export(params: Mapping[str, jax.Array], cfg_dict: Mapping, base: str, out: str) -> None:
   """The trained weights as an HF folder at `out` (tokenizer, processor files copied from `base`)."""
   # convert/ sits above ipjax; its exporter is the one Flax -> HF path (as post-training's `export_vlm`).
-  from convert.qwen3vl import export_hf
+  from ipjax.vlm.hf_checkpoint import export_hf
 
   from ipjax.params import undotted
   export_hf({undotted(k): np.asarray(v) for k, v in params.items()}, dict(cfg_dict), out, base=base,

@@ -38,7 +38,8 @@ from transformers import AutoTokenizer, Qwen3VLForConditionalGeneration
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 from transformers.models.qwen3_vl.processing_qwen3_vl import Qwen3VLProcessor
 
-from ipjax.vlm.image_policy import VLMImagePolicy
+from ipjax.data.kv_store import SampleKV
+from ipjax.grids import VLM_MAX_TOKENS, VLM_MIN_TOKENS, VLMImagePolicy
 
 # The prompt, special ids, image policy and token layout are torch-free (the Flax path uses them too);
 # they are re-exported here, where the precompute job and its callers have always found them.
@@ -107,8 +108,8 @@ def load_processor(path: str) -> NoVideoQwen3VLProcessor:
   return NoVideoQwen3VLProcessor(image_processor, tokenizer, None)
 
 
-def load_vlm(path: str, device: str = "cpu", dtype: str = "bf16", max_tokens: int = 256,
-             min_tokens: int = 64) -> VLM:
+def load_vlm(path: str, device: str = "cpu", dtype: str = "bf16", max_tokens: int = VLM_MAX_TOKENS,
+             min_tokens: int = VLM_MIN_TOKENS) -> VLM:
   """Loads a local Qwen3-VL folder (no download) for KV extraction.
 
   device: "cpu", "cuda" or "cuda:N". dtype: "bf16" or "fp32" (the compute dtype; storage is bf16 anyway).
@@ -202,22 +203,6 @@ class KVCapture:
     return exc_type is _StopForward
 
 
-@dataclasses.dataclass
-class ExtractedKV:
-  """One sample's KV: image_k/v [L, F, T_img, kv_heads, head_dim], text_k/v [L, T_text, kv_heads, head_dim].
-
-  dtype is bfloat16 (ml_dtypes) for storage, or float32 when extracted with `storage_bf16=False`.
-  image_grid: int32 [F, 2] (h, w) with T_img = h * w, row-major.
-  """
-
-  layers: tuple[int, ...]
-  image_k: np.ndarray
-  image_v: np.ndarray
-  image_grid: np.ndarray
-  text_k: np.ndarray
-  text_v: np.ndarray
-
-
 def to_numpy(x: torch.Tensor, storage_bf16: bool) -> np.ndarray:
   """A torch tensor as numpy: bf16 (rounded to nearest even by torch) as ml_dtypes.bfloat16, or float32."""
   x = x.detach().cpu()
@@ -228,7 +213,7 @@ def to_numpy(x: torch.Tensor, storage_bf16: bool) -> np.ndarray:
 
 @torch.inference_mode()
 def extract_kv(vlm: VLM, items: Sequence[tuple[np.ndarray, str]], layers: Sequence[int],
-               storage_bf16: bool = True, inputs=None, order: str = "frames_first") -> list[ExtractedKV]:
+               storage_bf16: bool = True, inputs=None, order: str = "frames_first") -> list[SampleKV]:
   """KV for a batch of (observed frames uint8 [F, H, W, 3], instruction) pairs, in one forward.
 
   inputs: `prepare_inputs(vlm, items, order)` when already made (e.g. on a loader thread while the model runs).
@@ -256,9 +241,10 @@ def extract_kv(vlm: VLM, items: Sequence[tuple[np.ndarray, str]], layers: Sequen
                            f"{frames.shape[2]} frames, the image policy {list(want)}")
     idx = torch.as_tensor(layout.image_index(), device=keys.device)  # [F, T]
     t0, t1 = layout.text
-    out.append(ExtractedKV(
+    out.append(SampleKV(
       layers=tuple(lay),
       image_k=to_numpy(keys[:, b, idx], storage_bf16), image_v=to_numpy(values[:, b, idx], storage_bf16),
       image_grid=layout.grid,
-      text_k=to_numpy(keys[:, b, t0:t1], storage_bf16), text_v=to_numpy(values[:, b, t0:t1], storage_bf16)))
+      text_k=to_numpy(keys[:, b, t0:t1], storage_bf16), text_v=to_numpy(values[:, b, t0:t1], storage_bf16),
+      exact=not storage_bf16))
   return out

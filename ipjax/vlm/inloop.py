@@ -45,6 +45,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ipjax.grids import VLM_MAX_TOKENS, VLM_MIN_TOKENS
+
 PREFIX = "vlm_"
 
 
@@ -56,8 +58,8 @@ class VLMInputSpec:
   max_frames: int  # S
   max_image_tokens: int  # Ti: per frame, >= the policy's h * w
   max_text_tokens: int  # Tt
-  max_tokens: int = 256  # the image policy (ipjax.vlm.image_policy)
-  min_tokens: int = 64
+  max_tokens: int = VLM_MAX_TOKENS  # the image policy (ipjax.grids)
+  min_tokens: int = VLM_MIN_TOKENS
   max_seq_len: int = 0  # L; 0: S * (Ti + 2) + Tt + 16 (frames with their vision start/end, the instruction,
                         # the chat-turn tokens)
   prompt_order: str = "frames_first"  # hf_kv.PROMPT_ORDERS (the precompute job's --prompt-order)
@@ -112,7 +114,7 @@ def sample_inputs(frames: np.ndarray, instruction: str, spec: VLMInputSpec,
   Raises ValueError naming the size that does not fit (the loader turns it into a SampleError), and
   `hf_kv.PolicyMismatch` when the processor disagrees with the image policy (a setup error).
   """
-  from ipjax.vlm import qwen3vl as q
+  from ipjax.vlm import qwen3vl_inputs as qi
   from ipjax.vlm.prompt import PolicyMismatch
   proc = proc or processing(spec.path, spec.max_tokens, spec.min_tokens)
   vc = proc.cfg.vision
@@ -122,9 +124,9 @@ def sample_inputs(frames: np.ndarray, instruction: str, spec: VLMInputSpec,
   if not 1 <= n <= S:
     raise ValueError(f"{n} observed frames for {S} VLM frame slots")
   inputs = proc.prepare([(frames, instruction)], spec.prompt_order)  # the precompute job's call
-  grid_thw = q._np(inputs["image_grid_thw"])
-  batch = q.prepare_batch(inputs, proc.cfg, max_patches=int(max(P, grid_thw.prod(-1).max())))
-  layout = q.token_layouts(batch, grid_thw, proc.ids, vc.spatial_merge_size)[0]
+  grid_thw = qi._np(inputs["image_grid_thw"])
+  batch = qi.prepare_batch(inputs, proc.cfg, max_patches=int(max(P, grid_thw.prod(-1).max())))
+  layout = qi.token_layouts(batch, grid_thw, proc.ids, vc.spatial_merge_size)[0]
   want = proc.policy.grid(*frames.shape[1:3])
   if np.any(layout.grid != np.asarray(want)):
     raise PolicyMismatch(f"the processor gave token grids {layout.grid.tolist()} for {frames.shape[1]}x"
@@ -172,6 +174,41 @@ def sample_inputs(frames: np.ndarray, instruction: str, spec: VLMInputSpec,
   return {PREFIX + k: v for k, v in out.items()}
 
 
+@dataclasses.dataclass(frozen=True)
+class LoaderInputs:
+  """The loader's `DataConfig.sample_inputs` for the VLM in the loop: one sample's padded VLM inputs from its
+  kept observed frames (stored resolution, unaugmented) and instruction, what the precompute job would
+  feed the VLM. The VLM's settings are here; the fixed sizes (S, Ti, Tt) are the loader's own
+  (`DataConfig.max_frames`, `max_image_tokens`, `max_text_tokens`). Picklable (the loader's workers build
+  their own processor, `processing`)."""
+
+  path: str  # local HF Qwen3-VL folder
+  max_tokens: int = VLM_MAX_TOKENS
+  min_tokens: int = VLM_MIN_TOKENS
+  max_seq_len: int = 0
+  prompt_order: str = "frames_first"
+
+  def spec(self, data_cfg) -> VLMInputSpec:
+    return VLMInputSpec(path=self.path, max_frames=data_cfg.max_frames, max_image_tokens=data_cfg.max_image_tokens,
+                        max_text_tokens=data_cfg.max_text_tokens, max_tokens=self.max_tokens,
+                        min_tokens=self.min_tokens, max_seq_len=self.max_seq_len, prompt_order=self.prompt_order)
+
+  def __call__(self, sample, data_cfg) -> dict[str, np.ndarray]:
+    from ipjax.data.schema import SampleError
+    from ipjax.vlm.prompt import PolicyMismatch
+    spec = self.spec(data_cfg)
+    instruction = sample.instruction_json()
+    why = check_instruction(spec, instruction)
+    if why:
+      raise SampleError(sample.sample_id, "instruction", why)
+    try:
+      return sample_inputs(sample.observed_images(), instruction, spec)
+    except PolicyMismatch:  # a setup error, not this sample's
+      raise
+    except (ValueError, KeyError) as e:
+      raise SampleError(sample.sample_id, "images", f"VLM inputs: {e}") from None
+
+
 # ------------------------------------------------------------------------------------------ on device
 
 def model_batch(batch: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
@@ -198,7 +235,7 @@ def vlm_kv(vlm, batch: Mapping[str, jax.Array], dropout_key: jax.Array | None = 
   """Runs the Flax Qwen3-VL `vlm` on the batch's `vlm_*` inputs; returns the stored-KV keys of the loader
   (kv_image_k/v `[B, L, S, Ti, kv_heads, head_dim]`, kv_image_mask `[B, S, Ti]`, kv_image_grid `[B, S, 2]`,
   kv_text_k/v `[B, L, Tt, kv_heads, head_dim]`, kv_text_mask `[B, Tt]`), in the VLM's compute dtype."""
-  from ipjax.vlm.qwen3vl import gather_kv
+  from ipjax.vlm.qwen3vl_inputs import gather_kv
   out = vlm(model_batch(batch), dropout_key=dropout_key)
   image_mask, text_mask = batch["vlm_image_mask"], batch["vlm_text_mask"]
   kv = gather_kv(out, dict(image_index=batch["vlm_image_index"], frame_valid=image_mask.any(-1),

@@ -34,7 +34,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ipjax.vlm.image_policy import VLMImagePolicy
+from ipjax.grids import VLMImagePolicy
 from ipjax.vlm.prompt import VLMError, build_prompt
 
 TOKENIZER_FILE = "tokenizer.json"

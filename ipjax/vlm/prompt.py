@@ -22,7 +22,7 @@ import dataclasses
 
 import numpy as np
 
-from ipjax.vlm.image_policy import VLMImagePolicy
+from ipjax.grids import VLM_MAX_TOKENS, VLM_MIN_TOKENS, VLMImagePolicy
 
 
 class VLMError(ValueError):
@@ -57,7 +57,7 @@ def special_ids(processor) -> SpecialIds:
   return ids
 
 
-def policy_for(processor, max_tokens: int = 256, min_tokens: int = 64) -> VLMImagePolicy:
+def policy_for(processor, max_tokens: int = VLM_MAX_TOKENS, min_tokens: int = VLM_MIN_TOKENS) -> VLMImagePolicy:
   """The image policy with the processor's own pixels-per-token (patch_size x merge_size)."""
   ip = processor.image_processor
   factor = int(ip.patch_size * ip.merge_size)

@@ -1,4 +1,8 @@
-"""The VLM image policy and the one mapping between VLM image tokens and geometric patches.
+"""Grid maths shared by the data, the model and the VLM: the geometric resize rule, the VLM image
+policy, the one mapping between VLM image tokens and geometric patches, and patch-centre coordinates.
+
+This module sits below every package (it imports only jax and numpy), so the loader, the model and the
+VLM read one definition of each rule.
 
 Two pathways look at the same stored frame (uint8 [H, W, 3], the `Sample.images` resolution):
 
@@ -47,6 +51,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 
 import jax.numpy as jnp
 
@@ -56,6 +61,10 @@ VLM_FACTOR = VLM_PATCH * VLM_MERGE  # one LLM token covers 32 x 32 px of the VLM
 GEO_PATCH = 14  # VGGT / DINOv2 patch size (px)
 GEO_WIDTH = 518  # VGGT "crop" preprocessing width (px)
 MAX_ASPECT = 200  # Qwen's smart_resize refuses more extreme aspect ratios
+# The paper's VLM token budget (section 5.2): 64-256 image tokens per frame, at most 64 instruction tokens.
+VLM_MAX_TOKENS = 256
+VLM_MIN_TOKENS = 64
+MAX_TEXT_TOKENS = 64
 
 Box = tuple[float, float, float, float]
 FULL_FRAME: Box = (0.0, 0.0, 1.0, 1.0)
@@ -69,8 +78,8 @@ class VLMImagePolicy:
   (patch 16 x merge 2 for Qwen3-VL; read it from the processor rather than assuming it).
   """
 
-  max_tokens: int = 256
-  min_tokens: int = 64
+  max_tokens: int = VLM_MAX_TOKENS
+  min_tokens: int = VLM_MIN_TOKENS
   factor: int = VLM_FACTOR
 
   def __post_init__(self):
@@ -135,17 +144,51 @@ class GeoView:
   crop: Box
 
 
-def geometric_view(height: int, width: int, target_width: int = GEO_WIDTH, patch: int = GEO_PATCH) -> GeoView:
-  """VGGT's "crop" preprocessing of a height x width frame: width -> 518, height -> round to a multiple
-  of 14 (Python round, as VGGT), centre-crop to 518 if taller."""
+def resize_rule(height: int, width: int, image_width: int = GEO_WIDTH, patch_size: int = GEO_PATCH,
+                max_height: int | None = None) -> tuple[int, int]:
+  """(out_h, out_w) of VGGT's "crop" preprocessing: width -> image_width, height rounded to a multiple of
+  patch_size (Python round, as VGGT), at most max_height (default image_width; taller frames are
+  centre-cropped to it, `source_window`)."""
   if height < 1 or width < 1:
     raise ValueError(f"empty frame {height}x{width}")
-  new_h = max(patch, round(height * (target_width / width) / patch) * patch)
-  if new_h <= target_width:
-    return GeoView((new_h, target_width), (new_h // patch, target_width // patch), FULL_FRAME)
-  top = (new_h - target_width) // 2
-  crop = (top / new_h, 0.0, (top + target_width) / new_h, 1.0)
-  return GeoView((target_width, target_width), (target_width // patch, target_width // patch), crop)
+  max_height = image_width if max_height is None else max_height
+  new_h = max(patch_size, round(height * (image_width / width) / patch_size) * patch_size)
+  return min(new_h, max_height), image_width
+
+
+def source_window(height: int, width: int, out_hw: tuple[int, int], zoom: float = 1.0
+                  ) -> tuple[int, int, int, int]:
+  """Integer pixel window (y0, x0, y1, x1) of the stored frame that becomes the out_hw view.
+
+  The rule scales the width to out_w; the rows kept are the centred ones that fill out_h at that
+  scale (all of them unless the frame is taller than the rule allows); `zoom` < 1 keeps a centred
+  fraction of that window.
+  """
+  out_h, out_w = out_hw
+  rows = height * min(1.0, (out_h / out_w) / (height / width))  # rows that cover out_h at the width's scale
+  win_w, win_h = width * zoom, rows * zoom
+  x0 = int(round((width - win_w) / 2))
+  y0 = int(round((height - win_h) / 2))
+  x1 = width - x0 if zoom == 1.0 else x0 + max(1, int(round(win_w)))
+  y1 = min(height, y0 + max(1, int(round(win_h))))
+  return y0, x0, y1, x1
+
+
+def geometric_view(height: int, width: int, target_width: int = GEO_WIDTH, patch: int = GEO_PATCH) -> GeoView:
+  """What `resize_rule` makes of a height x width frame at the paper's size: centre-cropped to square
+  when taller than wide enough to exceed `target_width` rows."""
+  full_h, out_w = resize_rule(height, width, target_width, patch, max_height=sys.maxsize)  # before the crop
+  out_h = min(full_h, target_width)
+  grid = (out_h // patch, out_w // patch)
+  if full_h <= target_width:
+    return GeoView((out_h, out_w), grid, FULL_FRAME)
+  top = (full_h - target_width) // 2
+  return GeoView((out_h, out_w), grid, (top / full_h, 0.0, (top + target_width) / full_h, 1.0))
+
+
+def patch_centres(n: int, patch: int) -> jnp.ndarray:
+  """float32 [n]: pixel coordinate of the centre of each of n patches of `patch` px ((i + 0.5) * patch)."""
+  return (jnp.arange(n, dtype=jnp.float32) + 0.5) * patch
 
 
 def geo_patch_positions(geo_grid: tuple[int, int], offset: float = 0.0) -> jnp.ndarray:
