@@ -13,7 +13,8 @@ the tiny model's sizes) with 0 and 2 worker processes, and at full size (518x392
 Qwen3-VL-4B's size: 4 layers x 8 heads x 128, 192 image tokens per frame) with 2 workers:
 batches/s after the first batch (worker start-up excluded). For the ratio the issue asks for, the
 same tiny-config batch goes through a jitted forward+backward of `IPerceive.tiny()` with a plain pose
-loss (no optimizer: a lower bound on the training step time).
+loss (no optimizer: a lower bound on the training step time). The JSON records the noise guard
+(benchmarks/common.py).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ import numpy as np  # noqa: E402
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from benchmarks.common import machine, table, write_json  # noqa: E402
+from benchmarks.common import guard_line, machine, matmul_gflops, noise_guard, table, write_json  # noqa: E402
 from ipjax.data import records, synthetic  # noqa: E402
 from ipjax.data.kv_store import KVWriter, SampleKV  # noqa: E402
 from ipjax.data.pipeline import DataConfig, Source, make_loader  # noqa: E402
@@ -106,18 +107,13 @@ def bench_train_step(batch: dict, reps: int = 5) -> dict:
   from flax import nnx
 
   from ipjax.model.config import IPerceiveConfig
+  from ipjax.model.inputs import model_inputs
   from ipjax.model.iperceive import IPerceive
 
-  model = IPerceive(IPerceiveConfig.tiny(), rngs=nnx.Rngs(0))
-  inputs = {
-      "images": jnp.asarray(batch["images"], jnp.float32) / 255.0,
-      "frame_mask": jnp.asarray(batch["frame_mask"]),
-      "target": jnp.asarray(batch["pose_enc"][:, -1]),
-      "kv": {"image_k": jnp.asarray(batch["kv_image_k"]), "image_v": jnp.asarray(batch["kv_image_v"]),
-             "image_valid": jnp.asarray(batch["kv_image_mask"]),
-             "image_grid": jnp.asarray(batch["kv_image_grid"]),
-             "text_k": jnp.asarray(batch["kv_text_k"]), "text_v": jnp.asarray(batch["kv_text_v"]),
-             "text_valid": jnp.asarray(batch["kv_text_mask"])}}
+  cfg = IPerceiveConfig.tiny()
+  model = IPerceive(cfg, rngs=nnx.Rngs(0))
+  images, frame_mask, kv = model_inputs(batch, cfg.geometry.patch_size)  # as the train step reads a batch
+  inputs = {"images": images, "frame_mask": frame_mask, "kv": kv, "target": jnp.asarray(batch["pose_enc"][:, -1])}
 
   def loss_fn(m, x):
     out = m(x["images"], x["frame_mask"], x["kv"])
@@ -142,6 +138,7 @@ def main() -> None:
   p.add_argument("--batches", type=int, default=30)
   p.add_argument("--out", default="data.json")
   a = p.parse_args()
+  guard = noise_guard({"jax": matmul_gflops("jax")})
   gen = [bench_generator(128, a.scenes), bench_generator(256, max(1, a.scenes - 1))]
   print(table(gen, ["what", "samples", "frames", "seconds", "samples_per_s_per_core", "render_ms_per_frame"]))
   loaders, train = [], None
@@ -167,8 +164,9 @@ def main() -> None:
     print(table([train], ["what", "batch", "compile_s", "step_s", "steps_per_s"]))
   ratio = loaders[1]["batches_per_s"] / train["steps_per_s"]
   print(f"loader (2 workers, tiny config) / tiny fwd+bwd step rate = {ratio:.1f}x")
+  print(guard_line(guard))
   path = write_json(a.out, {"machine": machine(), "generator": gen, "loader": loaders, "train_step": train,
-                            "loader_over_step": round(ratio, 2)})
+                            "loader_over_step": round(ratio, 2), "noise_guard": guard})
   print(f"wrote {path}")
 
 

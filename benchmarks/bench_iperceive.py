@@ -27,8 +27,9 @@ import time
 
 import numpy as np
 
-from benchmarks.bench_vggt import SMALL, parse_case, worker_matmul
-from benchmarks.common import machine, peak_rss_gib, run_worker, table, time_runs, write_json
+from benchmarks.bench_vggt import SMALL, parse_case
+from benchmarks.common import (guard_line, machine, matmul_gflops, noise_guard, peak_rss_gib, run_worker, table,
+                               time_runs, write_json)
 
 BENCH_FUSION_LAYERS = (0, 1, 3, 4)
 FULL_HW = (392, 518)  # VGGT's 4:3 input (28 x 37 patches)
@@ -47,7 +48,7 @@ def bench_config():
 
 
 def vlm_grid(h: int, w: int) -> tuple[int, int]:
-  from ipjax.vlm.image_policy import VLMImagePolicy
+  from ipjax.grids import VLMImagePolicy
   return VLMImagePolicy().grid(h, w)
 
 
@@ -59,11 +60,11 @@ def inputs(cfg, case: tuple[int, int, int], seed: int = 0) -> tuple[np.ndarray, 
   t_img, t_txt, n_txt = gh * gw + 8, 56, 48
   n_layers, kvh, hd = len(cfg.vlm_layers), cfg.vlm_kv_heads, cfg.vlm_head_dim
   normal = lambda *shape: rng.normal(size=shape).astype(np.float32)
-  kv = {"image_k": normal(1, n_layers, s, t_img, kvh, hd), "image_v": normal(1, n_layers, s, t_img, kvh, hd),
-        "image_valid": np.broadcast_to(np.arange(t_img) < gh * gw, (1, s, t_img)).copy(),
-        "image_grid": np.tile(np.asarray([gh, gw], np.int32), (1, s, 1)),
-        "text_k": normal(1, n_layers, t_txt, kvh, hd), "text_v": normal(1, n_layers, t_txt, kvh, hd),
-        "text_valid": (np.arange(t_txt) < n_txt)[None]}
+  kv = {"kv_image_k": normal(1, n_layers, s, t_img, kvh, hd), "kv_image_v": normal(1, n_layers, s, t_img, kvh, hd),
+        "kv_image_mask": np.broadcast_to(np.arange(t_img) < gh * gw, (1, s, t_img)).copy(),
+        "kv_image_grid": np.tile(np.asarray([gh, gw], np.int32), (1, s, 1)),
+        "kv_text_k": normal(1, n_layers, t_txt, kvh, hd), "kv_text_v": normal(1, n_layers, t_txt, kvh, hd),
+        "kv_text_mask": (np.arange(t_txt) < n_txt)[None]}
   return rng.random((1, s, h, w, 3), dtype=np.float32), np.ones((1, s), bool), kv
 
 
@@ -85,7 +86,7 @@ def targets(case: tuple[int, int, int], seed: int = 1) -> dict[str, np.ndarray]:
 # ----------------------------------------------------------------------------- workers (one per process)
 
 def worker_weights(path: str) -> dict:
-  from convert.iperceive import METADATA_KEY, config_json
+  from ipjax.weights.iperceive import METADATA_KEY, config_json
   from convert.torch_iperceive import perturbed_state_dict
   from safetensors.torch import save_file
   cfg = bench_config()
@@ -134,9 +135,9 @@ def worker_jax(weights: str, case: str, reps: int, mode: str, attention: str) ->
   import jax.numpy as jnp
   from flax import nnx
 
-  from convert.iperceive import key_maps
-  from convert.mapping import torch_to_flax
-  from convert.vggt import TensorSource
+  from ipjax.weights.iperceive import key_maps
+  from ipjax.weights.mapping import torch_to_flax
+  from ipjax.weights.vggt import TensorSource
   from ipjax import losses as L
   from ipjax.flops import xla_flops
   from ipjax.model.init import from_params
@@ -232,8 +233,7 @@ def worker_flops(frames: int, heads: str) -> dict:
           "count_s": time.perf_counter() - t0}
 
 
-WORKERS = {"weights": worker_weights, "torch": worker_torch, "jax": worker_jax, "flops": worker_flops,
-           "matmul": worker_matmul}
+WORKERS = {"weights": worker_weights, "torch": worker_torch, "jax": worker_jax, "flops": worker_flops}
 
 
 # ----------------------------------------------------------------------------- driver
@@ -270,12 +270,15 @@ def main(argv: list[str] | None = None) -> int:
     argv_ = ["--worker", name, "--worker-args", json.dumps(wargs)]
     return run_worker("benchmarks.bench_iperceive", argv_, env)
 
-  results: dict = {"machine": machine(), "threads": args.threads,
+  # The noise guard (benchmarks/common.py), on all cores whatever --threads says: it is read against what
+  # this machine reaches alone; measured here in the driver, on the CPU the workers use.
+  os.environ.setdefault("JAX_PLATFORMS", "cpu")
+  guard = noise_guard({"jax": matmul_gflops("jax"), **({"torch": matmul_gflops("torch")} if args.cases else {})})
+  results: dict = {"machine": machine(), "threads": args.threads, "noise_guard": guard,
                    "bench_config": {**SMALL, "fusion_layers": BENCH_FUSION_LAYERS},
                    "cases": {}, "full_size": []}
   rows = []
   if args.cases:
-    results["matmul_gflops"] = {fw: worker("matmul", fw)["gflops"] for fw in ("torch", "jax")}
     with tempfile.TemporaryDirectory() as tmp:
       weights = os.path.join(tmp, "weights.safetensors")
       results["params"] = worker("weights", weights)["params"]
@@ -319,14 +322,13 @@ def main(argv: list[str] | None = None) -> int:
       if e["paper_runtime_s"] and base["paper_runtime_s"]:
         r["paper_x"] = f"{e['paper_runtime_s'] / base['paper_runtime_s']:.2f}"
   if rows:
-    print(f"\nbench config ({results['params']:,} params, {args.threads} thread(s)), "
-          "matmul peak f32 GFLOP/s: "
-          f"torch {results['matmul_gflops']['torch']:.0f}, jax {results['matmul_gflops']['jax']:.0f}")
+    print(f"\nbench config ({results['params']:,} params, {args.threads} thread(s))")
     print(table(rows, list(rows[0])))
   if full_rows:
     print(f"\nfull size at {FULL_HW[0]}x{FULL_HW[1]}, per sample (observed frames + target); "
           f"FLOPs from XLA cost analysis, VLM by 2 x params x tokens; paper: RTX 4090, VLM included")
     print(table(full_rows, list(full_rows[0])))
+  print(guard_line(guard))
   print("wrote", write_json(args.json, results))
   return 0
 

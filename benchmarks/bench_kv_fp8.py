@@ -18,7 +18,7 @@ returns it (`encode_kv` / `decode_kv`). Two KV draws: N(0, 1), and "outliers" (p
 exp(N(0, 1)) as k_norm's weights give keys, and 2% of tokens x 20 as attention-sink tokens give values).
 For scale: the change float32 -> bf16 KV (bf16's own rounding) and the fusion's whole effect (bf16 KV
 against no KV). Each change is the worst over `--seeds` draws, the fusion's effect the smallest. Prints
-tables and writes JSON.
+tables and writes JSON, with the noise guard (benchmarks/common.py).
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from benchmarks.common import machine, table, write_json  # noqa: E402
+from benchmarks.common import guard_line, machine, matmul_gflops, noise_guard, table, write_json  # noqa: E402
 from ipjax import precompute  # noqa: E402
 from ipjax.data import kv_store  # noqa: E402
 
@@ -104,13 +104,14 @@ def rel_l2(a, b) -> float:
 
 
 def batch_kv(kvs: list, grids: np.ndarray) -> dict[str, np.ndarray]:
-  """SampleKVs (or dicts of their arrays) -> the model's KV dict in float32, no padding; grids [B, F, 2]."""
+  """SampleKVs (or dicts of their arrays) -> the model's KV dict (the loader's `kv_*` keys) in float32, no
+  padding; grids [B, F, 2]."""
   get = lambda kv, n: kv[n] if isinstance(kv, dict) else getattr(kv, n)
-  out = {n: np.stack([np.asarray(get(kv, n), np.float32) for kv in kvs]) for n in kv_store.ARRAYS}
-  b, _, s, t = out["image_k"].shape[:4]
-  out["image_valid"] = np.ones((b, s, t), bool)
-  out["image_grid"] = grids
-  out["text_valid"] = np.ones((b, out["text_k"].shape[2]), bool)
+  out = {f"kv_{n}": np.stack([np.asarray(get(kv, n), np.float32) for kv in kvs]) for n in kv_store.ARRAYS}
+  b, _, s, t = out["kv_image_k"].shape[:4]
+  out["kv_image_mask"] = np.ones((b, s, t), bool)
+  out["kv_image_grid"] = grids
+  out["kv_text_mask"] = np.ones((b, out["kv_text_k"].shape[2]), bool)
   return out
 
 
@@ -175,6 +176,7 @@ def main(argv: list[str] | None = None) -> int:
   ap.add_argument("--seeds", type=int, default=3, help="draws of images, KV and gates per model (worst kept)")
   ap.add_argument("--out", default="kv_fp8.json", help="results file name in benchmarks/results/")
   args = ap.parse_args(argv)
+  guard = noise_guard({"jax": matmul_gflops("jax")})
 
   storage = bench_storage(args.samples)
   shown = [{**r, **{k: f"{r[k] / 2 ** 20:.3f}" for k in r if k.endswith("_B")},
@@ -203,8 +205,10 @@ def main(argv: list[str] | None = None) -> int:
   print(table(shown, ["model", "kv", "target_pose_enc_max_abs", "target_pose_enc_rel_l2",
                       "target_pose_enc_bf16_vs_f32_rel_l2", "target_pose_enc_fusion_rel_l2",
                       "tp_fraction_of_fusion", "pose_enc_rel_l2", "depth_rel_l2", "world_points_rel_l2"]))
+  print(guard_line(guard))
   path = write_json(args.out, {"machine": machine(), "samples": args.samples, "storage": storage,
-                               "paper_samples": PAPER_SAMPLES, "paper_total": totals, "outputs": outputs})
+                               "paper_samples": PAPER_SAMPLES, "paper_total": totals, "outputs": outputs,
+                               "noise_guard": guard})
   print(f"\nwrote {path}")
   return 0
 

@@ -24,7 +24,8 @@ the model and of the start pose, and the paired differences (model - start, mode
 instruction) with their 95% bootstrap intervals: a rung learns its task when model - start is below 0
 on e_r and above 0 on F1, and uses the words when model - other is above 0 on F1, each interval
 excluding 0. Writes benchmarks/results/learning.json (and each rung's run and evaluation under
---workdir).
+--workdir), with the noise guard (benchmarks/common.py: the train and eval times are a result only when
+it passes).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ import subprocess
 import sys
 import time
 
-from benchmarks.common import machine, table, write_json
+from benchmarks.common import guard_line, machine, matmul_gflops, noise_guard, table, write_json
 
 RUNGS = {
     "random": ["--config.standin.vlm=False", "--config.standin.geometry=False"],
@@ -116,6 +117,7 @@ def main(argv=None) -> int:
           file=sys.stderr)
     return 2
   extra = a.switches.split()
+  guard = noise_guard({"jax": matmul_gflops("jax")})
   results = []
   for name in names:
     print(f"== rung {name}", flush=True)
@@ -130,7 +132,9 @@ def main(argv=None) -> int:
            "train+eval (s)": f"{r['train_s'] + r['eval_s']:.0f}"}
     rows.append(row)
   print(table(rows, list(rows[0])))
-  path = write_json(a.out, {"machine": machine(), "steps": a.steps, "switches": extra, "rungs": results})
+  print(guard_line(guard))
+  path = write_json(a.out, {"machine": machine(), "steps": a.steps, "switches": extra, "rungs": results,
+                            "noise_guard": guard})
   print(f"wrote {path}")
   return 0
 

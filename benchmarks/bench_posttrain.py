@@ -6,7 +6,7 @@
 For configs/pretrain.py:VARIANT and configs/posttrain.py:VARIANT in one process: the real train step
 (`ipjax.train.build`) compiled ahead of time on one loader batch, then timed over `--reps` steps after a
 warm-up; the minimum and the median, and post/pre as a ratio of the minima (the steady numbers on a
-shared machine). Writes benchmarks/results/posttrain_<variant>.json.
+shared machine), and the noise guard (benchmarks/common.py). Writes benchmarks/results/posttrain_<variant>.json.
 """
 
 from __future__ import annotations
@@ -15,13 +15,14 @@ import argparse
 import sys
 import time
 
-from benchmarks.common import machine, table, write_json
+from benchmarks.common import guard_line, machine, matmul_gflops, noise_guard, table, write_json
 
 
 def step_times(config, reps: int) -> dict:
   from ipjax import train as T
+  from ipjax import builtin_data
   from ipjax.data.pipeline import make_loader
-  T.ensure_builtin_data(config)
+  builtin_data.ensure_builtin_data(config)
   run = T.build(config, "/tmp/bench_posttrain")
   with make_loader({**T.data_config(config), "num_workers": 0}, "train", seed=0) as loader:
     batch = T.device_batch(run, next(loader))
@@ -47,6 +48,7 @@ def main(argv=None) -> int:
   args = ap.parse_args(argv)
   import jax
   from configs import posttrain, pretrain
+  guard = noise_guard({"jax": matmul_gflops("jax")})
   jax.config.update("jax_default_matmul_precision", "highest")
   rows = []
   for name, module in (("pretrain", pretrain), ("posttrain", posttrain)):
@@ -58,8 +60,10 @@ def main(argv=None) -> int:
   ratio = round(rows[1]["step_s_min"] / rows[0]["step_s_min"], 2)
   print(table(rows, ["stage", "compile_s", "step_s_min", "step_s_median", "steps_per_s"]))
   print(f"post/pre step time: {ratio}x")
+  print(guard_line(guard))
   path = write_json(f"posttrain_{args.variant}.json", {"variant": args.variant, "rows": rows,
-                                                       "post_over_pre": ratio, "machine": machine()})
+                                                       "post_over_pre": ratio, "machine": machine(),
+                                                       "noise_guard": guard})
   print(f"wrote {path}")
   return 0
 

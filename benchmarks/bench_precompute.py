@@ -12,7 +12,7 @@ bare forward (hooks, early stop) per sample.
 Part 2 (`--real-4b`): the Qwen3-VL-4B architecture (config in ipjax.vlm.tiny.qwen3vl_4b_config) with
 random bf16 weights, built without any download, one sample of `--frames` frames + an instruction,
 forward up to layer 35's V projection. Needs ~9 GB of RAM; it is skipped when less than 14 GiB is
-available. Prints a table and writes JSON.
+available. Prints a table and writes JSON, with the noise guard (benchmarks/common.py).
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import statistics
 import sys
 import tempfile
@@ -33,6 +32,7 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
+from benchmarks.common import guard_line, matmul_gflops, noise_guard, peak_rss_gib  # noqa: E402
 from ipjax import precompute  # noqa: E402
 from ipjax.data import records  # noqa: E402
 from ipjax.data.schema import Sample  # noqa: E402
@@ -63,10 +63,6 @@ def mem_available_gib() -> float:
       if line.startswith("MemAvailable:"):
         return int(line.split()[1]) / 2 ** 20
   return float("nan")
-
-
-def peak_rss_gib() -> float:
-  return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
 
 
 def bench_tiny(args, tmp: str) -> dict:
@@ -152,6 +148,8 @@ def main(argv=None) -> int:
   ap.add_argument("--repeats", type=int, default=2, help="timed 4B forwards after the first")
   ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "precompute.json"))
   args = ap.parse_args(argv)
+  # On all cores (the machine's best alone is the reference), before torch is held to --threads.
+  guard = noise_guard({"jax": matmul_gflops("jax"), "torch": matmul_gflops("torch")})
   torch.set_num_threads(args.threads)
   from transformers.utils import logging as hf_logging
   hf_logging.disable_progress_bar()
@@ -159,7 +157,7 @@ def main(argv=None) -> int:
   result = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "cpu": platform.processor() or platform.machine(),
             "cores": os.cpu_count(), "threads": args.threads, "torch": torch.__version__,
             "frames_per_sample": args.frames, "frame_hw": [392, 518], "vlm_tokens_per_frame": 192,
-            "layers": list(LAYERS)}
+            "layers": list(LAYERS), "noise_guard": guard}
   with tempfile.TemporaryDirectory() as tmp:
     result["tiny"] = bench_tiny(args, tmp)
   print(f"\ntiny Qwen3-VL ({result['tiny']['params'] / 1e6:.2f} M params, fp32), {args.frames} frames of "
@@ -184,6 +182,7 @@ def main(argv=None) -> int:
       kv = precompute.storage_per_sample(args.frames, 192, 40)
       print(f"  storage for this sample at the default policy (+40 instruction tokens): "
             f"{kv / 2 ** 20:.2f} MiB")
+  print(guard_line(guard))
   os.makedirs(os.path.dirname(args.out), exist_ok=True)
   with open(args.out, "w") as f:
     json.dump(result, f, indent=1)

@@ -4,7 +4,8 @@
     python -m benchmarks.bench_train --part memory    # full-size I-Perceive train step under fsdp=8 (compile only)
 
 speed: the real train step (`ipjax.train.build`) on loader batches of the built-in synthetic data,
-MFU = XLA's FLOPs of the step / step time / the f32 matmul peak measured in the same run.
+MFU = XLA's FLOPs of the step / step time / the f32 matmul peak measured in the same run (the noise
+guard's, benchmarks/common.py, which both parts record).
 memory: 8 fake CPU devices, mesh fsdp=8, the full-size model (VGGT-1B geometry, Qwen3-VL-4B KV
 shapes), bf16 compute, full remat, one sample of 4 frames (`--frames 1,4`: each count) at 518x392 per
 device; XLA's memory analysis of the compiled step (arguments = params + optimizer state + batch
@@ -24,16 +25,16 @@ import time
 
 import numpy as np
 
-from benchmarks.common import machine, table, write_json
+from benchmarks.common import guard_line, machine, matmul_gflops, noise_guard, table, write_json
 
 
-def speed(steps: int) -> dict:
+def speed(steps: int, peak: float) -> dict:
+  """Rows per config; MFU against `peak` FLOP/s."""
   import jax
   from configs.pretrain import get_config
-  from ipjax import observe, train as T
+  from ipjax import builtin_data, train as T
   from ipjax.data.pipeline import make_loader
   from ipjax.flops import xla_flops
-  peak = observe.measured_peak_flops()
   rows = []
   for name, size in (("tiny", "tiny"), ("bench", "bench")):
     config = get_config("tiny")
@@ -41,7 +42,7 @@ def speed(steps: int) -> dict:
     if size == "bench":  # bench_vggt's SMALL geometry; the tiny data's stored KV has VLM layers 8 and 35
       config.model.geometry = {}
       config.model.iperceive = dict(fusion_layers=(0, 3), vlm_layers=(8, 35))
-    T.ensure_builtin_data(config)
+    builtin_data.ensure_builtin_data(config)
     run = T.build(config, "/tmp/bench_train")
     with make_loader(dict(config.data), "train", seed=0) as loader:
       batches = [T.device_batch(run, next(loader)) for _ in range(min(steps, 8))]
@@ -65,7 +66,7 @@ def speed(steps: int) -> dict:
                  "GFLOP/step": f"{flops / 1e9:.1f}", "MFU_%": f"{100 * flops / dt / peak:.1f}",
                  "first_step_s": f"{first:.1f}"})
     print(table(rows[-1:], list(rows[-1])), flush=True)
-  return {"peak_gflops": peak / 1e9, "rows": rows}
+  return {"rows": rows}
 
 
 MEMORY = r"""
@@ -75,7 +76,7 @@ os.environ["JAX_PLATFORMS"] = "cpu"
 sys.path.insert(0, {root!r})
 import jax, jax.numpy as jnp
 from configs.pretrain import get_config
-from ipjax import train as T
+from ipjax import builtin_data, train as T
 c = get_config()
 c.mesh.update(dict(data=1, fsdp=8, tensor=1))
 c.data.load_kv = False
@@ -131,11 +132,14 @@ def main() -> int:
   parser.add_argument("--frames", default="4", help="memory: observed frames per sample, comma list")
   parser.add_argument("--attention", default="auto", help="memory: attention implementation (model.attention)")
   args = parser.parse_args()
+  gflops = matmul_gflops("jax")
+  guard = noise_guard({"jax": gflops})
   if args.part == "speed":
-    result = speed(args.steps)
+    result = speed(args.steps, gflops * 1e9)
   else:
     result = memory([int(v) for v in args.frames.split(",")], args.attention)
-  print("wrote", write_json(f"train_{args.part}.json", {"machine": machine(), **result}))
+  print(guard_line(guard))
+  print("wrote", write_json(f"train_{args.part}.json", {"machine": machine(), "noise_guard": guard, **result}))
   return 0
 
 

@@ -1,12 +1,14 @@
 """VGGT forward (aggregator + camera, depth and point heads): jitted ipjax against the PyTorch
 reference, on the same weights and inputs, same CPU, same run.
 
-    python -m benchmarks.bench_vggt                       # full-size VGGT-1B, 2x154x210 and 4x252x252
+    python -m benchmarks.bench_vggt                       # full-size VGGT-1B, 2x154x210, 4x252x252, 8x252x252
     python -m benchmarks.bench_vggt --size small --cases 2x154x210 --reps 3   # quick iteration
 
 Each implementation runs in its own process (so peak memory is its own); the f32 matmul peak of
-each framework is measured in the same run, and the ratio jax/torch is the number to read. Writes
-benchmarks/results/vggt_forward_<size>.json.
+each framework is measured in the same run (the noise guard), and the ratio jax/torch is the number to
+read. The `attn/sdpa` column is the global attention alone at each case's token count (forward, ipjax's
+`--attention` implementation against torch's SDPA, the model's heads); benchmarks/bench_attention.py
+times every implementation and the backward. Writes benchmarks/results/vggt_forward_<size>.json.
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ import time
 
 import numpy as np
 
-from benchmarks.common import machine, peak_rss_gib, run_worker, table, time_runs, write_json
+from benchmarks.common import (guard_line, machine, matmul_gflops, noise_guard, peak_rss_gib, run_worker, table,
+                               time_runs, write_json)
 
 SMALL = dict(embed_dim=256, dino_depth=4, dino_heads=4, depth=6, num_heads=4, dpt_layers=(1, 3, 4, 5),
              camera_trunk_depth=2, camera_heads=4, dpt_features=64, dpt_out_channels=(32, 64, 128, 128))
@@ -83,7 +86,7 @@ def worker_torch(size: str, weights: str, case: str, reps: int) -> dict:
 
 def worker_jax(size: str, weights: str, case: str, reps: int, attention: str) -> dict:
   import jax
-  from convert.vggt import TensorSource, import_vggt
+  from ipjax.weights.vggt import TensorSource, import_vggt
   from ipjax.flops import xla_flops
   from ipjax.model.init import from_params
   from ipjax.model.vggt import VGGT
@@ -130,30 +133,24 @@ def worker_compile(size: str, depth: int, case: str) -> dict:
 
 def worker_matmul(framework: str, n: int = 2048, reps: int = 10) -> dict:
   """f32 n^3 matmul GFLOP/s: the hardware reference the model's FLOP/s are read against."""
-  a = np.random.default_rng(0).random((n, n), dtype=np.float32)
-  if framework == "torch":
-    import torch
-    torch.set_num_threads(os.cpu_count())
-    ta = torch.from_numpy(a)
-    timing = time_runs(lambda: ta @ ta, reps, warmup=2)
-  else:
-    import jax
-    ja = jax.numpy.asarray(a)
-    mm = jax.jit(lambda x: x @ x)
-    timing = time_runs(lambda: mm(ja).block_until_ready(), reps, warmup=2)
-  return {"gflops": 2 * n ** 3 / timing["median_s"] / 1e9}
+  return {"gflops": matmul_gflops(framework, n, reps)}
 
 
-def worker_convert(size: str, weights: str, out: str) -> dict:
-  """`python -m convert.vggt` on the safetensors file: time and peak memory of a full import + Orbax write."""
-  from convert.vggt import main as convert_main
-  t0 = time.perf_counter()
-  rc = convert_main([weights, out, "--config", "vggt-1b" if size == "full" else "tiny"]) if size == "full" else 0
-  return {"rc": rc, "seconds": time.perf_counter() - t0, "peak_rss_gib": peak_rss_gib()}
-
-
-WORKERS = {"weights": worker_weights, "convert": worker_convert, "torch": worker_torch, "jax": worker_jax, "compile": worker_compile,
+WORKERS = {"weights": worker_weights, "torch": worker_torch, "jax": worker_jax, "compile": worker_compile,
            "matmul": worker_matmul}
+
+
+def attention_alone(size: str, case: str, reps: int, attention: str, tmp: str) -> dict:
+  """The case's global attention alone, forward: ipjax `attention` against torch's SDPA (bench_attention)."""
+  from benchmarks.bench_attention import attention_worker, global_tokens, heads_and_dim
+  tokens, (heads, head_dim) = global_tokens(case), heads_and_dim(geometry_config(size))
+  out_path = os.path.join(tmp, f"sdpa_{case}.npy")
+  t = attention_worker("torch", tokens, heads, head_dim, reps, False, out_path)
+  j = attention_worker("jax", tokens, heads, head_dim, reps, False, [attention], out_path)
+  r = j["impls"][attention]
+  return {"tokens": tokens, "torch_s": t["forward"]["median_s"], "jax_s": r["forward"]["median_s"],
+          "ratio": r["forward"]["median_s"] / t["forward"]["median_s"], "auto_choice": j["auto_choice"],
+          "max_abs_err": r["max_abs_err_vs_torch"]}
 
 
 # ----------------------------------------------------------------------------- driver
@@ -161,7 +158,7 @@ WORKERS = {"weights": worker_weights, "convert": worker_convert, "torch": worker
 def main(argv: list[str] | None = None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("--size", default="full", choices=["full", "small"])
-  parser.add_argument("--cases", default="2x154x210,4x252x252", help="comma list of SxHxW")
+  parser.add_argument("--cases", default="2x154x210,4x252x252,8x252x252", help="comma list of SxHxW")
   parser.add_argument("--reps", type=int, default=5)
   parser.add_argument("--attention", default="auto", help="ipjax attention implementation")
   parser.add_argument("--compile-depths", default="6,24", help="depths for the compile-time check ('' = skip)")
@@ -177,17 +174,16 @@ def main(argv: list[str] | None = None) -> int:
     return run_worker("benchmarks.bench_vggt", ["--worker", name, "--worker-args", json.dumps(wargs)], env)
 
   peaks = {fw: worker("matmul", fw)["gflops"] for fw in ("torch", "jax")}
-  rows, results = [], {"machine": machine(), "size": args.size, "matmul_gflops": peaks, "cases": {}}
+  guard = noise_guard(peaks)
+  rows, results = [], {"machine": machine(), "size": args.size, "matmul_gflops": peaks, "noise_guard": guard,
+                       "cases": {}}
   with tempfile.TemporaryDirectory() as tmp:
     weights = os.path.join(tmp, "weights.safetensors")
     results["params"] = worker("weights", args.size, weights)["params"]
-    if args.size == "full":
-      results["convert"] = worker("convert", args.size, weights, os.path.join(tmp, "orbax"))
-      print(f"convert.vggt: {results['convert']['seconds']:.0f} s, peak RSS {results['convert']['peak_rss_gib']:.2f} GiB",
-            flush=True)
     for case in args.cases.split(","):
       t = worker("torch", args.size, weights, case, args.reps)
       j = worker("jax", args.size, weights, case, args.reps, args.attention)
+      attn = attention_alone(args.size, case, args.reps, args.attention, tmp)
       pose_err = float(np.linalg.norm(np.subtract(j["pose_enc"], t["pose_enc"])) / np.linalg.norm(t["pose_enc"]))
       gflops = j["flops"] / 1e9
       row = {
@@ -196,17 +192,20 @@ def main(argv: list[str] | None = None) -> int:
           "jax_%peak": f"{100 * gflops / j['median_s'] / peaks['jax']:.0f}",
           "torch_%peak": f"{100 * gflops / t['median_s'] / peaks['torch']:.0f}",
           "compile_s": f"{j['compile_s']:.1f}", "rss_torch": f"{t['peak_rss_gib']:.2f}",
-          "rss_jax": f"{j['peak_rss_gib']:.2f}", "pose_rel_l2": f"{pose_err:.1e}",
+          "rss_jax": f"{j['peak_rss_gib']:.2f}", "attn/sdpa": f"{attn['ratio']:.2f}",
+          "pose_rel_l2": f"{pose_err:.1e}",
       }
       rows.append(row)
       results["cases"][case] = {"torch": {k: v for k, v in t.items() if k != "pose_enc"},
-                                "jax": {k: v for k, v in j.items() if k != "pose_enc"}, "pose_rel_l2": pose_err}
+                                "jax": {k: v for k, v in j.items() if k != "pose_enc"}, "pose_rel_l2": pose_err,
+                                "attention_alone": attn}
       print(table([row], list(row)), flush=True)
   if args.compile_depths:
     results["compile_vs_depth"] = [worker("compile", args.size, int(d), args.cases.split(",")[0])
                                    for d in args.compile_depths.split(",")]
-  print(f"\nmatmul peak (f32 2048^3, GFLOP/s): torch {peaks['torch']:.0f}, jax {peaks['jax']:.0f}")
+  print()
   print(table(rows, list(rows[0])))
+  print(guard_line(guard))
   for c in results.get("compile_vs_depth", []):
     print(f"compile at depth {c['depth']}: lower {c['lower_s']:.1f} s + compile {c['compile_s']:.1f} s")
   print("wrote", write_json(f"vggt_forward_{args.size}.json", results))

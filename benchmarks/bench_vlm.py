@@ -35,34 +35,25 @@ import time
 
 import numpy as np
 
-from benchmarks.common import machine, peak_rss_gib, run_worker, table, time_runs, write_json
+from benchmarks.common import (guard_line, machine, matmul_gflops, noise_guard, peak_rss_gib, run_worker, table,
+                               time_runs, write_json)
 
 INSTRUCTION = '{"instruction": "walk to the left of the red chair and face the window", "point": [412, 230]}'
 
 
-def small_config():
-  """The tiny config widened: 36 layers, hidden 256, 8 / 4 heads of 32; ViT depth 6, hidden 64."""
-  from transformers import Qwen3VLConfig
-
-  from ipjax.vlm import tiny
-  d = tiny.tiny_config().to_dict()
-  d["text_config"].update(hidden_size=256, intermediate_size=768, num_attention_heads=8,
-                          num_key_value_heads=4)
-  d["vision_config"].update(depth=6, hidden_size=64, intermediate_size=128, num_heads=2, out_hidden_size=256,
-                            deepstack_visual_indexes=[1, 3, 5])
-  return Qwen3VLConfig.from_dict(d)
+# The tiny config (ipjax.vlm.tiny.tiny_config) widened: 36 layers, hidden 256, 8 / 4 heads of 32; ViT depth 6,
+# hidden 64.
+SMALL_TEXT = dict(hidden_size=256, intermediate_size=768, num_attention_heads=8, num_key_value_heads=4)
+SMALL_VISION = dict(depth=6, hidden_size=64, intermediate_size=128, num_heads=2, out_hidden_size=256,
+                    deepstack_visual_indexes=[1, 3, 5])
 
 
 # ----------------------------------------------------------------------------- forward workers
 
 def write_small(folder: str, seed: int = 0) -> None:
-  import torch
+  """The small random Qwen3-VL with its tokenizer and image processor, as an HF folder."""
   from ipjax.vlm import tiny
-  torch.manual_seed(seed)
-  model = tiny.random_model(small_config(), seed=seed)
-  model.save_pretrained(folder)
-  tiny.byte_level_tokenizer().save_pretrained(folder)
-  tiny.image_processor().save_pretrained(folder)
+  tiny.write_tiny(folder, seed=seed, text_overrides=SMALL_TEXT, vision_overrides=SMALL_VISION)
 
 
 def inputs_npz(folder: str, path: str) -> None:
@@ -97,12 +88,12 @@ def worker_torch(folder: str, npz: str, reps: int, threads: int) -> dict:
 
 def worker_jax(folder: str, npz: str, reps: int, threads: int) -> dict:
   import jax
-  from convert import qwen3vl as cq
+  from ipjax.vlm import hf_checkpoint as wq
   from ipjax.model.init import from_params
-  from ipjax.vlm import qwen3vl as q
-  params, _, cfg = cq.import_hf(folder)
+  from ipjax.vlm import qwen3vl as q, qwen3vl_inputs as qi
+  params, _, cfg = wq.import_hf(folder)
   model = from_params(lambda r: q.Qwen3VL(cfg, rngs=r), params)
-  batch = q.prepare_batch(dict(np.load(npz)), cfg)
+  batch = qi.prepare_batch(dict(np.load(npz)), cfg)
   batch = jax.device_put(batch)
   fwd = jax.jit(lambda m, b: m(b))
   t0 = time.perf_counter()
@@ -121,7 +112,7 @@ def jax_thread_env(threads: int) -> dict:
   return {"XLA_FLAGS": f"intra_op_parallelism_threads={threads}"}
 
 
-def bench_forward(reps: int, threads: int, rounds: int) -> dict:
+def bench_forward(reps: int, threads: int, rounds: int, guard: dict) -> dict:
   """`rounds` alternations torch, flax, torch, flax, ... (each a fresh process), so slow drifts in the
   machine's load hit both sides; per implementation the median over all its timed runs."""
   runs = {"torch": [], "jax": []}
@@ -145,8 +136,9 @@ def bench_forward(reps: int, threads: int, rounds: int) -> dict:
   ratio = jax_row["median_s"] / torch_row["median_s"]
   print(table(rows, ["impl", "threads", "params", "seq", "median_ms", "min_ms", "rss_gib"]))
   print(f"flax / transformers median forward time: {ratio:.2f} (flax compile {jax_row['compile_s']:.1f} s)")
+  print(guard_line(guard))
   payload = dict(rows=rows, ratio_flax_over_torch=ratio, ratio_of_min=jax_row["min_s"] / torch_row["min_s"],
-                 machine=machine(), reps=reps, rounds=rounds, threads=threads,
+                 machine=machine(), reps=reps, rounds=rounds, threads=threads, noise_guard=guard,
                  case="2 x 512x512 frames + instruction, KV at layers 8,15,23,35, fp32, batch 1")
   print("wrote", write_json("vlm_forward.json", payload))
   return payload
@@ -154,23 +146,27 @@ def bench_forward(reps: int, threads: int, rounds: int) -> dict:
 
 # ----------------------------------------------------------------------------- memory (8 fake devices)
 
-def synthetic_batch(cfg, batch_size: int, frames: int = 2, grid: int = 16, text: int = 48) -> dict:
-  """prepare_batch() output for `batch_size` samples of `frames` x (grid*32)^2 px frames + `text` tokens."""
-  from ipjax.vlm import qwen3vl as q
-  tok = grid * grid
+def synthetic_batch(cfg, batch_size: int, frames: int = 2, grid: int | tuple[int, int] = 16,
+                    text: int = 48) -> dict:
+  """prepare_batch() output for `batch_size` samples of `frames` frames of grid (h, w) tokens each (an int:
+  square; (h*32) x (w*32) px) + `text` instruction tokens, in the chat layout: 3 turn tokens, per frame
+  vision start, image tokens, vision end, the instruction, 2 closing tokens. Ids outside the special tokens
+  are taken modulo the vocabulary, so the tiny VLM's small vocabulary works too."""
+  from ipjax.vlm import qwen3vl_inputs as qi
+  gh, gw = (grid, grid) if isinstance(grid, int) else grid
+  vocab = cfg.text.vocab_size
   rows = []
   for _ in range(batch_size):
-    ids = [151644, 872, 198]
+    ids = [151644 % vocab, 872 % vocab, 198]
     for _ in range(frames):
-      ids += [cfg.vision_start_token_id] + [cfg.image_token_id] * tok + [cfg.vision_end_token_id]
-    ids += [1000 + i for i in range(text)] + [151645, 198]
+      ids += [cfg.vision_start_token_id] + [cfg.image_token_id] * (gh * gw) + [cfg.vision_end_token_id]
+    ids += [(1000 + i) % vocab for i in range(text)] + [151645 % vocab, 198]
     rows.append(ids)
   ids = np.asarray(rows, np.int64)
-  p = 2 * grid
-  grid_thw = np.asarray([[1, p, p]] * (batch_size * frames))
+  grid_thw = np.asarray([[1, 2 * gh, 2 * gw]] * (batch_size * frames))
   pixel = np.zeros((int(grid_thw.prod(-1).sum()), cfg.vision.patch_dim), np.float32)
-  return q.prepare_batch(dict(input_ids=ids, attention_mask=np.ones_like(ids), pixel_values=pixel,
-                              image_grid_thw=grid_thw), cfg)
+  return qi.prepare_batch(dict(input_ids=ids, attention_mask=np.ones_like(ids), pixel_values=pixel,
+                               image_grid_thw=grid_thw), cfg)
 
 
 def worker_memory(remat: str, frozen_dtype: str, rank: int) -> dict:
@@ -249,7 +245,7 @@ def worker_memory(remat: str, frozen_dtype: str, rank: int) -> dict:
               compile_s=round(compile_s, 1), host_rss_gib=round(peak_rss_gib(), 2))
 
 
-def bench_memory(variants: list[tuple[str, str]], rank: int) -> dict:
+def bench_memory(variants: list[tuple[str, str]], rank: int, guard: dict) -> dict:
   env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=8", "JAX_PLATFORMS": "cpu"}
   rows = []
   for remat, dtype in variants:
@@ -257,7 +253,8 @@ def bench_memory(variants: list[tuple[str, str]], rank: int) -> dict:
     rows.append(run_worker("benchmarks.bench_vlm", ["--worker", "memory", remat, dtype, str(rank)], env=env))
   print(table(rows, ["remat", "frozen_dtype", "lora_rank", "batch", "seq", "argument_gib", "temp_gib",
                      "output_gib", "alias_gib", "peak_per_device_gib", "compile_s"]))
-  payload = dict(rows=rows, machine=machine(),
+  print(guard_line(guard))
+  payload = dict(rows=rows, machine=machine(), noise_guard=guard,
                  note="per-device bytes from compiled.memory_analysis() on 8 fake CPU devices; fsdp=8, "
                       "compute bf16")
   print("wrote", write_json("vlm_lora_memory_fsdp8.json", payload))
@@ -285,10 +282,14 @@ def main(argv=None) -> int:
       res = worker_memory(rest[0], rest[1], int(rest[2]))
     print(json.dumps(res))
     return 0
-  if args.part in ("forward", "all"):
-    bench_forward(args.reps, args.threads, args.rounds)
+  # The noise guard on all cores (what the machine reaches alone is its reference), in this driver process;
+  # torch's only where torch is timed (the forward part).
+  forward = args.part in ("forward", "all")
+  guard = noise_guard({"jax": matmul_gflops("jax"), **({"torch": matmul_gflops("torch")} if forward else {})})
+  if forward:
+    bench_forward(args.reps, args.threads, args.rounds, guard)
   if args.part in ("memory", "all"):
-    bench_memory([tuple(v.split(":")) for v in args.variants.split(",")], args.rank)
+    bench_memory([tuple(v.split(":")) for v in args.variants.split(",")], args.rank, guard)
   return 0
 
 

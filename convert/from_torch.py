@@ -5,9 +5,11 @@
 IN is a state_dict in the key layout of `convert/torch_iperceive.py` (as `python -m convert.to_torch`
 writes it), float32 or bfloat16 (read as float32). The model config comes from IN's `__metadata__`
 (`ipjax_config`), or from `--config` (which wins if both are there). A `.pt`/`.pth` file is read with
-`torch.load(weights_only=True)` and needs `--config`. CKPT becomes an Orbax parameter checkpoint
+`torch.load(weights_only=True, mmap=True)` and needs `--config`. CKPT becomes an Orbax parameter checkpoint
 (ipjax/checkpoint.py) with `model_config.json` and `conversion_report.json` beside the arrays. Strict:
-missing, unexpected and mis-shaped keys are all listed and nothing is written.
+missing, unexpected and mis-shaped keys are all listed and nothing is written. Memory: IN is read one
+tensor at a time without mapping it (`ipjax.weights.tensor_files`) and each parameter is built once, so
+the peak is about the output (float32) plus one tensor and the interpreter.
 """
 
 from __future__ import annotations
@@ -23,10 +25,10 @@ PROG = "python -m convert.from_torch"
 
 def convert(src: str, ckpt: str, config: str | None = None) -> dict:
   """IN -> CKPT; returns the conversion report."""
-  from convert.iperceive import CONFIG_FILE, config_json, key_maps, read_safetensors_config, resolve_config, \
+  from ipjax.weights.iperceive import CONFIG_FILE, config_json, key_maps, read_safetensors_config, resolve_config, \
     save_checkpoint
-  from convert.mapping import check_keys, torch_to_flax
-  from convert.vggt import TensorSource
+  from ipjax.weights.mapping import check_keys, torch_to_flax
+  from ipjax.weights.vggt import TensorSource
 
   if not os.path.isfile(src):
     raise FileNotFoundError(f"no checkpoint file at {src}")
@@ -58,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
   args = parser.parse_args(argv)
   from safetensors import SafetensorError
 
-  from convert.mapping import ConversionError
+  from ipjax.weights.mapping import ConversionError
   t0 = time.time()
   try:
     report = convert(args.src, args.ckpt, args.config)

@@ -5,10 +5,12 @@
 CKPT is an Orbax parameter checkpoint (ipjax/checkpoint.py `save_params`, e.g. written by
 `python -m convert.from_torch`) with its `model_config.json`; `--config` is needed only when that file
 is missing. OUT holds VGGT's key names for the parts VGGT has and the model's own names for the rest
-(convert/iperceive.py), the config in its `__metadata__`, and loads strictly into
+(ipjax/weights/iperceive.py), the config in its `__metadata__`, and loads strictly into
 `convert.torch_iperceive.IPerceiveReference.from_file(OUT)`. `--bf16` writes bfloat16 (round to
 nearest even), as the paper releases its inference checkpoint; the default is float32, bit-exact.
 Strict: every parameter of the config's model must be in CKPT with its shape, and nothing else.
+Memory: CKPT is read a few leaves at a time (`ipjax.checkpoint.ParamReader`) and OUT written tensor by
+tensor, so the export holds about one stacked leaf, not the checkpoint.
 """
 
 from __future__ import annotations
@@ -27,9 +29,10 @@ def export(ckpt: str, out: str, bf16: bool = False, config: str | None = None) -
   """CKPT -> OUT.safetensors; returns a report (tensors, params, bytes, dtype)."""
   import ml_dtypes
 
-  from convert.iperceive import METADATA_KEY, check_params, config_json, key_maps, read_checkpoint_config, \
+  from ipjax.weights.iperceive import METADATA_KEY, check_params, config_json, key_maps, read_checkpoint_config, \
     resolve_config, write_safetensors
-  from ipjax.checkpoint import load_params
+  from ipjax.checkpoint import ParamReader
+  from ipjax.weights.mapping import leaf_order
 
   if not os.path.isdir(ckpt):
     raise FileNotFoundError(f"no parameter checkpoint directory at {ckpt}")
@@ -42,10 +45,11 @@ def export(ckpt: str, out: str, bf16: bool = False, config: str | None = None) -
   if not os.path.isfile(os.path.join(ckpt, "_CHECKPOINT_METADATA")):  # what every Orbax save writes
     raise ValueError(f"{ckpt} is not an Orbax parameter checkpoint (no _CHECKPOINT_METADATA)")
   try:
-    params = load_params(ckpt)
+    # Leaf by leaf in the order the file is written: the export holds about one stacked leaf.
+    params = ParamReader(ckpt, order=leaf_order(maps))
   except Exception as e:  # orbax raises many types for unreadable checkpoints; report them on one line
     raise ValueError(f"cannot read the parameter checkpoint {ckpt}: {type(e).__name__}: {e}") from e
-  report = check_params(params, abstract)
+  report = check_params(params.abstract, abstract)
   report["ipjax_leaves"], report["tensors"] = report["tensors"], len(maps)
   dtype = ml_dtypes.bfloat16 if bf16 else np.float32
   metadata = {METADATA_KEY: config_json(cfg), "format": "pt"}
@@ -64,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
   args = parser.parse_args(argv)
   from safetensors import SafetensorError
 
-  from convert.mapping import ConversionError
+  from ipjax.weights.mapping import ConversionError
   t0 = time.time()
   try:
     report = export(args.ckpt, args.out, args.bf16, args.config)

@@ -17,7 +17,8 @@ wrapper shared by every method (`ExecutionWrapper`):
    already gathered), the robot turns in place about the world's up axis by `explore_deg` (growing
    with each repeat) before it looks, so a new view enters the context.
 
-The view actually seen (rendered by the synthetic renderer, RGB and depth) is appended to the
+The view actually seen (rendered by the synthetic renderer, RGB and depth; on an ingested scan traced
+through its fused grid, `FusedScene.render`, a shaded grid view rather than a photograph) is appended to the
 context (the newest 5 are kept), and the next iteration starts. The model's new frames need new VLM
 keys and values, computed on the fly with `--vlm`. Reported: voxel-matching F1 (and CV) per iteration
 with 95% bootstrap intervals, how often the wrapper corrected or explored, and for the model the
@@ -39,9 +40,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ipjax import metrics
+from ipjax import compile_cache, metrics
 from ipjax.baselines import BASELINES, MAX_EYE_HEIGHT, MIN_EYE_HEIGHT, Case
-from ipjax.data.render import render
+from ipjax.data.ingest.fuse import render_view
 from ipjax.data.schema import MAX_CONTEXT, Sample
 
 PROG = "ipjax.closed_loop"
@@ -153,7 +154,7 @@ def loop_sample(sample: Sample, context: list[View]) -> Sample:
 def f1_of(case: Case, c2w: np.ndarray, vis_gt: np.ndarray) -> tuple[float, bool]:
   s = case.sample
   vis = case.grid.visible(c2w, s.intrinsics[-1], s.frame_size, reachable_from=s.cam_to_world[0][:3, 3])
-  r = render(case.scene, c2w, s.intrinsics[-1], s.frame_size, shade=False)
+  r = render_view(case.scene, c2w, s.intrinsics[-1], s.frame_size, shade=False)
   frac = metrics.target_fraction(r.instance, s.target_object_id)
   cv = metrics.constraint_violation(frac, case.grid.in_collision(c2w[:3, 3]))
   return metrics.voxel_f1(vis_gt, vis)["f1"], cv
@@ -176,7 +177,7 @@ def run_case(method: Callable, sample: Sample, scene, grid: metrics.SceneGrid, s
     proposal, _ = method(Case(s, scene, grid))
     ex = wrapper(np.asarray(proposal, np.float64), [sample.cam_to_world[0]] + [v.c2w for v in context])
     f1, cv = f1_of(base, ex.scored, vis_gt)
-    r = render(scene, ex.observed, k, hw)
+    r = render_view(scene, ex.observed, k, hw)
     context.append(View(r.rgb, r.depth, ex.observed))
     out["f1"].append(f1)
     out["cv"].append(cv)
@@ -194,7 +195,7 @@ def run(methods: dict[str, Callable], data_dir: str, split: str, out_dir: str, s
   from tqdm import tqdm
 
   from ipjax.data import records
-  from ipjax.data.synthetic import load_scene
+  from ipjax.data.ingest.fuse import load_scene
   from ipjax.evaluate import cases_by_scene
   try:
     source = records.open_split(data_dir, split)
@@ -323,7 +324,8 @@ def write_outputs(out_dir: str, report: dict, episodes: dict, methods: dict) -> 
 def build_parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(prog=f"python -m {PROG}", description=__doc__.split("\n\n")[0],
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--data", required=True, help="data directory with scenes/ (ipjax.data.synthetic output)")
+  p.add_argument("--data", required=True,
+                 help="data directory with scenes/ (ipjax.data.synthetic or ipjax.data.ingest output)")
   p.add_argument("--split", default="test")
   p.add_argument("--checkpoint", default=None, help="model checkpoint directory (WORKDIR/model)")
   p.add_argument("--vlm", default=None, help="local Qwen3-VL folder, Hugging Face or converted by python -m "
@@ -340,6 +342,7 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--name", default="I-Perceive (ipjax)", help="the model's label")
   p.add_argument("--threads", type=int, default=0, help="torch CPU threads for the VLM (0: torch's default)")
   p.add_argument("--quiet", action="store_true")
+  compile_cache.add_arguments(p)
   return p
 
 
@@ -349,6 +352,7 @@ def main(argv=None) -> int:
   from ipjax.evaluate import EvalError, ModelMethod
   from ipjax.inference import CheckpointError, InputError, Predictor
   a = build_parser().parse_args(argv)
+  compile_cache.enable(a.compile_cache, a.no_compile_cache)
   try:
     if not a.checkpoint and not a.baseline:
       raise LoopError("nothing to run: give --checkpoint and/or --baseline")

@@ -1,5 +1,8 @@
 """Score a model and baselines on a test split the way the paper does (section 6, appendices D-E).
 
+Over 500 lines on purpose: the whole protocol in one place (cases, methods and baselines, the words
+control, refinement, tables, intervals and plots), so every number in a results table has one code path.
+
     python -m ipjax.evaluate --checkpoint runs/tiny/model --kv data/synthetic_tiny_kv \\
         --data data/synthetic_tiny --split test --baseline start --baseline nbv --out eval/tiny
 
@@ -13,7 +16,9 @@ are grouped by scene, so each scene's occupancy grid, surface voxels and distanc
 once (`metrics.SceneGrid`); per case every method predicts one camera-to-world pose in the world frame (the
 model's normalised output times the loader's `scale`, composed with the start camera), the predicted
 view is rendered with the synthetic renderer at the sample's resolution and intrinsics (the robot's
-camera, for every method), and the metrics are computed (`ipjax.metrics`): e_t (m), e_r (deg),
+camera, for every method; an ingested scan's view is traced through its fused grid instead,
+`ipjax.data.ingest.fuse.FusedScene.render`, so the target's visibility counts its fused voxels), and the
+metrics are computed (`ipjax.metrics`): e_t (m), e_r (deg),
 voxel-matching F1 (k = 2), constraint violation (target not visible in the render, or a collision), and
 the method's runtime (the model: VLM KV when computed on the fly plus the geometric forward, compilation
 excluded; baselines: their wall time). The model gets as many observed frames as it was trained with
@@ -42,7 +47,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ipjax import metrics
+from ipjax import compile_cache, metrics
 from ipjax.baselines import BASELINES, Case
 
 PROG = "ipjax.evaluate"
@@ -198,7 +203,7 @@ class OtherInstruction:
 
 def score(case: Case, c2w: np.ndarray, vis_gt: np.ndarray, keep_render: bool = False) -> tuple[dict, object]:
   """Every metric of one predicted pose against the case's target frame; (row, render or None)."""
-  from ipjax.data.render import render
+  from ipjax.data.ingest.fuse import render_view
   s = case.sample
   gt, k, hw = s.cam_to_world[-1], s.intrinsics[-1], s.frame_size
   if not np.all(np.isfinite(c2w)):  # a diverged prediction: a failure on every count, never a crash
@@ -210,7 +215,7 @@ def score(case: Case, c2w: np.ndarray, vis_gt: np.ndarray, keep_render: bool = F
   feasible = case.grid.feasible(c2w[:3, 3], reachable_from=start)
   vis = case.grid.visible(c2w, k, hw, reachable_from=start)  # empty when infeasible: F1 0
   f1 = metrics.voxel_f1(vis_gt, vis)
-  r = render(case.scene, c2w, k, hw, shade=keep_render)
+  r = render_view(case.scene, c2w, k, hw, shade=keep_render)
   frac = metrics.target_fraction(r.instance, s.target_object_id) if s.target_object_id is not None else 0.0
   collide = case.grid.in_collision(c2w[:3, 3])
   row = {"e_t": float(metrics.translation_error(c2w, gt)), "e_r": float(metrics.rotation_error_deg(c2w, gt)),
@@ -234,7 +239,7 @@ def run(methods: dict[str, Callable], data_dir: str, split: str, out_dir: str, l
   from tqdm import tqdm
 
   from ipjax.data import records
-  from ipjax.data.synthetic import load_scene
+  from ipjax.data.ingest.fuse import load_scene
   try:
     source = records.open_split(data_dir, split)
   except (FileNotFoundError, KeyError, ValueError) as e:
@@ -429,6 +434,7 @@ def plot_metrics(out_dir: str) -> None:
 def plot_cases(path: str, gallery, methods: list[str]) -> None:
   """One row per case: start, ground-truth target, each method's rendered view, a top-down map."""
   from ipjax import plots
+  from ipjax.data.ingest.fuse import FusedScene
   plt = plots.pyplot()
   cols = 3 + len(methods)
   # Constrained layout leaves room for the wrapped instruction above each row and the map's labels.
@@ -453,19 +459,22 @@ def plot_cases(path: str, gallery, methods: list[str]) -> None:
       a.axis("off")
     k = sample.intrinsics[0]
     fov = 2 * math.atan(sample.frame_size[1] / 2 / k[0, 0])
-    boxes = [o.bounds() for o in scene.furniture()]
-    target = [o.instance_id for o in scene.furniture()].index(sample.target_object_id) \
-        if sample.target_object_id in [o.instance_id for o in scene.furniture()] else None
-    plots.room_outline(ax[-1], scene.size, boxes, highlight=target)
+    if isinstance(scene, FusedScene):  # an ingested scan: its grid's extent and object boxes, seen from above
+      plane, (lo, hi), ids, boxes = scene.map_axes(), scene.extent(), *scene.footprints()
+      lo, hi = lo[list(plane)], hi[list(plane)]
+    else:
+      plane, lo, hi = (0, 1), np.zeros(2), np.asarray(scene.size[:2], np.float64)
+      ids, boxes = [o.instance_id for o in scene.furniture()], [o.bounds() for o in scene.furniture()]
+    target = ids.index(sample.target_object_id) if sample.target_object_id in ids else None
+    plots.room_outline(ax[-1], hi - lo, boxes, highlight=target, origin=lo)
     cams = [(sample.cam_to_world[0], fov, colours["start"], "start" if r == 0 else None),
             (sample.cam_to_world[-1], fov, colours["gt"], "GT" if r == 0 else None)]
     cams += [(shots[n][2], fov, palette[c % len(palette)], n if r == 0 else None)
              for c, n in enumerate(methods) if n != "start"]  # the start baseline is the start camera
-    plots.topdown(ax[-1], cams, (0, 1), ("x (m)", "y (m)"), length=0.5)
+    plots.topdown(ax[-1], cams, plane, ("xyz"[plane[0]] + " (m)", "xyz"[plane[1]] + " (m)"), length=0.5)
     ax[-1].set_aspect("equal", adjustable="box")
     # The room and every camera within a room's size of it; cameras further out sit on the map's edge.
-    plots.fit_view(ax[-1], cams, (0, 1), (-1, -1), (scene.size[0] + 1, scene.size[1] + 1),
-                   reach=max(scene.size[0], scene.size[1]))
+    plots.fit_view(ax[-1], cams, plane, lo - 1, hi + 1, reach=float(np.max(hi - lo)))
     ax[-1].tick_params(labelsize=6)
   plots.save(fig, path)
 
@@ -475,7 +484,8 @@ def plot_cases(path: str, gallery, methods: list[str]) -> None:
 def build_parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(prog=f"python -m {PROG}", description=__doc__.split("\n\n")[0],
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--data", required=True, help="data directory with scenes/ (ipjax.data.synthetic output)")
+  p.add_argument("--data", required=True,
+                 help="data directory with scenes/ (ipjax.data.synthetic or ipjax.data.ingest output)")
   p.add_argument("--split", default="test")
   p.add_argument("--checkpoint", default=None, help="model checkpoint directory (WORKDIR/model)")
   p.add_argument("--kv", default=None, help="precomputed VLM KV of the data (python -m ipjax.precompute)")
@@ -503,6 +513,7 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--image-width", type=int, default=None, help="override the checkpoint's image width")
   p.add_argument("--threads", type=int, default=0, help="torch CPU threads for the VLM (0: torch's default)")
   p.add_argument("--quiet", action="store_true", help="no progress bar")
+  compile_cache.add_arguments(p)
   return p
 
 
@@ -511,6 +522,7 @@ def main(argv=None) -> int:
   from ipjax.data.schema import SampleError
   from ipjax.inference import InputError
   a = build_parser().parse_args(argv)
+  compile_cache.enable(a.compile_cache, a.no_compile_cache)
   try:
     if not a.checkpoint and not a.baseline:
       raise EvalError("nothing to evaluate: give --checkpoint and/or --baseline")

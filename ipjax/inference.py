@@ -1,11 +1,15 @@
 """Running a trained I-Perceive model: loading a checkpoint, preprocessing, VLM KV, one forward pass.
 
+Over 500 lines on purpose: one `Predictor` (checkpoint, settings, the VLM of either backend, request
+checks, batching and the jitted forward) that predict, evaluate and closed_loop share, so every caller
+prepares inputs exactly as training did.
+
     model, cfg = load_model("runs/tiny/model")
     predictor = Predictor.from_checkpoint("runs/tiny/model", vlm_path="data/tiny_vlm")
     [pred] = predictor.predict([Request(images=[start, ctx], instruction="look at the red chair")])
     pred.cam_to_world          # [4, 4] target camera-to-world in the start camera's frame
 
-A checkpoint directory is what `convert.iperceive.save_checkpoint` writes (the trainer writes one to
+A checkpoint directory is what `ipjax.weights.iperceive.save_checkpoint` writes (the trainer writes one to
 WORKDIR/model): an Orbax parameter checkpoint plus `model_config.json`. How images are prepared must
 match training, so the preprocessing settings (`InferenceSettings`: the geometric image width, the
 VLM's token budget per frame, the observed frames per sample in training) are read from, in order:
@@ -14,7 +18,7 @@ VLM's token budget per frame, the observed frames per sample in training) are re
 the paper's defaults (518 px, 64-256 VLM tokens); command-line flags override them.
 
 Every request goes through the loader's own per-sample transform (`ipjax.data.pipeline.prepare`)
-and the trainer's batch adapter (`ipjax.train.model_inputs`), so inference sees exactly what
+and the trainer's batch adapter (`ipjax.model.inputs.model_inputs`), so inference sees exactly what
 training saw: the resize rule (width -> image_width, height rounded to the patch size and
 centre-cropped to max_height), the instruction as `Sample.instruction_json()` (the 2D point in 0-1000
 coordinates), the VLM prompt and KV layout of the offline precompute (`ipjax.vlm.hf_kv`). With a Flax
@@ -47,25 +51,27 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from ipjax import geometry
+from ipjax import compile_cache, geometry, grids
 from ipjax.data import pipeline
 from ipjax.data.kv_store import SampleKV
 from ipjax.data.schema import MAX_CONTEXT, Sample, SampleError
 from ipjax.model.config import IPerceiveConfig
+from ipjax.model.inputs import KV_KEYS
 from ipjax.refine import RefineConfig
 from ipjax.model.iperceive import AIM_VISIBILITY, IPerceive, grounded_points
 
 MAX_OBSERVED = 1 + MAX_CONTEXT
 SETTINGS_FILE = "inference.json"
 TEXT_BUCKET = 128  # instruction KV is padded to a multiple of this, so few shapes compile
+# VLM image tokens per frame are padded to a multiple of the token budget over this (`image_token_bucket`).
+IMAGE_TOKEN_BUCKETS = 4
 DEFAULT_FOV_DEG = 60.0  # horizontal FoV assumed for the placeholder intrinsics when none are given
 MIN_IMAGE_SIDE = 32  # px: one VLM token covers 32 x 32 px, so a smaller side holds less than one token
 UPSCALE_WARN = 1.25  # images upscaled more than this (to the model's width) get a warning
 # A field of view outside this range (degrees) is degenerate: an untrained or collapsed camera head.
 SANE_FOV_DEG = (1.0, 179.0)
 # Batch keys the model reads (the rest of a loader batch is supervision or host-only).
-MODEL_KEYS = ("images", "frame_mask", "crop_box", "kv_image_k", "kv_image_v", "kv_image_mask",
-              "kv_image_grid", "kv_text_k", "kv_text_v", "kv_text_mask")
+MODEL_KEYS = ("images", "frame_mask", "crop_box") + KV_KEYS
 
 
 class CheckpointError(ValueError):
@@ -83,8 +89,8 @@ class InputError(ValueError):
 # ================================================================================ checkpoints
 
 def read_config(checkpoint_dir: str) -> IPerceiveConfig:
-  """The model config stored beside the parameters (`convert.iperceive.read_checkpoint_config`)."""
-  from convert.iperceive import read_checkpoint_config
+  """The model config stored beside the parameters (`ipjax.weights.iperceive.read_checkpoint_config`)."""
+  from ipjax.weights.iperceive import read_checkpoint_config
   if not os.path.isdir(checkpoint_dir):
     raise CheckpointError(f"{checkpoint_dir}: no such checkpoint directory")
   try:
@@ -100,8 +106,8 @@ def load_model(checkpoint_dir: str, dtype=jnp.float32) -> tuple[IPerceive, IPerc
 
   dtype: the compute dtype (parameters stay float32).
   """
-  from convert.iperceive import abstract_iperceive, check_params
-  from convert.mapping import ConversionError
+  from ipjax.weights.iperceive import abstract_iperceive, check_params
+  from ipjax.weights.mapping import ConversionError
   from ipjax.checkpoint import load_params
   from ipjax.model.init import from_params
 
@@ -126,10 +132,10 @@ class InferenceSettings:
 
   image_width: int = 518  # geometric image width (px); height by the loader's resize rule
   max_height: int | None = None  # None: image_width (taller frames are centre-cropped)
-  vlm_max_tokens: int = 256  # VLM image policy: token budget per frame
-  vlm_min_tokens: int = 64  # and its floor
+  vlm_max_tokens: int = grids.VLM_MAX_TOKENS  # VLM image policy: token budget per frame
+  vlm_min_tokens: int = grids.VLM_MIN_TOKENS  # and its floor
   max_frames: int | None = None  # observed frames in training (evaluation's default); None: all
-  max_text_tokens: int = 64  # longest instruction in training (longer samples were skipped); paper: 64
+  max_text_tokens: int = grids.MAX_TEXT_TOKENS  # longest instruction in training (longer samples were skipped); paper: 64
   prompt_order: str = "frames_first"  # the VLM prompt of the KV the model was trained on (hf_kv.PROMPT_ORDERS)
   source: str = "defaults"  # where they were read from (informational)
 
@@ -353,12 +359,38 @@ def _bucket(n: int, size: int) -> int:
   return max(size, -(-n // size) * size)
 
 
+def image_token_bucket(n: int, max_tokens: int) -> int:
+  """The VLM image tokens per frame a batch is padded to: n rounded up to a multiple of max_tokens /
+  IMAGE_TOKEN_BUCKETS, at most max(n, max_tokens), so every frame size whose token grid falls in one band
+  shares one compiled program.
+
+  Why: the geometric height is VGGT's rule (a multiple of the patch set by the aspect ratio alone: 640x480,
+  652x489, 1296x968 and 1280x960 all give 518x392), but the VLM's token grid (`grids.VLMImagePolicy`) tracks
+  the absolute size below the budget (at 64-256 tokens: 480x360 -> 11 x 15 = 165 tokens, 500x375 -> 12 x 16
+  = 192) and the aspect above it (4:3 -> 13 x 18 = 234, 3:2 -> 247, 16:9 -> 252), and the KV was padded to
+  the exact count: one program per count. Bucketed, all of those above the budget give 256 (the budget,
+  as the training loader pads, `DataConfig.max_image_tokens`) and sub-budget sizes share bands of 64
+  (480x360 and 500x375 -> 192). This sizes the KV of the torch backend and of precomputed KV
+  (`data_config`) and of the Flax VLM's inputs (`flax_kv.host_inputs`).
+
+  What changes: only the masked padding of the image KV. The tokens, their positions and the geometric
+  image are the same, so predictions agree with the exact padding to float32 rounding (the attention's
+  sums run over more, masked, entries); a frame whose count is on a bucket (e.g. 518x518 -> 256, or the
+  tiny policy's 64x48 -> 4) gives the identical program and results.
+  """
+  step = max(1, max_tokens // IMAGE_TOKEN_BUCKETS)
+  return min(-(-n // step) * step, max(n, max_tokens))
+
+
 class Predictor:
-  """A model ready to predict: the jitted forward (compiled once per input shape), the preprocessing
-  settings, and optionally the VLM for on-the-fly KV.
+  """A model ready to predict: the jitted forward (compiled once per input shape; frame sizes share shapes
+  through TEXT_BUCKET and `image_token_bucket`, and JAX's persistent cache keeps the programs across
+  processes when `ipjax.compile_cache.enable` ran), the preprocessing settings, and optionally the VLM for
+  on-the-fly KV.
 
   log: called with a line before and after each slow phase (VLM KV, compiling, the forward), so a
-  command-line caller can say what is happening; None (the default) says nothing.
+  command-line caller can say what is happening, with a live line on stderr while compiling when it is a
+  terminal (`compile_cache.Compiling`); None (the default) says nothing.
   """
 
   def __init__(self, model: IPerceive, cfg: IPerceiveConfig,
@@ -373,7 +405,7 @@ class Predictor:
                             f"{self.patch}")
     graphdef, self._state = nnx.split(model)
     patch = self.patch
-    from ipjax.train import model_inputs
+    from ipjax.model.inputs import model_inputs
     # The Flax VLM (`ipjax.vlm.flax_kv`): its KV is computed in this same program from the batch's `vlm_*`
     # host inputs, so its parameters are the program's argument beside the geometric model's.
     vlm_graphdef = None
@@ -431,7 +463,8 @@ class Predictor:
     kw = {}
     if kvs is not None:
       kw = dict(load_kv=True, kv_layers=tuple(self.cfg.vlm_layers),
-                max_image_tokens=max(kv.num_image_tokens for kv in kvs),
+                max_image_tokens=image_token_bucket(max(kv.num_image_tokens for kv in kvs),
+                                                    self.settings.vlm_max_tokens),
                 max_text_tokens=_bucket(max(kv.num_text_tokens for kv in kvs), TEXT_BUCKET))
     return pipeline.DataConfig(sources=(pipeline.Source("<memory>", kv="<memory>"),), batch_size=1,
                                max_frames=max_frames, image_width=self.settings.image_width,
@@ -466,8 +499,7 @@ class Predictor:
                             self.cfg.vlm_layers, storage_bf16=True, order=self.settings.prompt_order)
     seconds = time.perf_counter() - t0
     self._say(f"VLM keys and values: {seconds:.1f} s")
-    return [SampleKV(layers=o.layers, image_k=o.image_k, image_v=o.image_v, image_grid=o.image_grid,
-                     text_k=o.text_k, text_v=o.text_v) for o in outs], seconds
+    return outs, seconds
 
   def batch(self, samples: Sequence[Sample], kvs: Sequence[SampleKV] | None,
             max_frames: int | None = None) -> dict[str, np.ndarray]:
@@ -490,21 +522,18 @@ class Predictor:
   def forward(self, batch: dict[str, np.ndarray], with_geometry: bool = False
               ) -> tuple[dict[str, np.ndarray], float]:
     """(outputs as numpy, seconds of the forward alone). Compiles ahead of time on a new input shape
-    (its seconds in `last_compile_s`), so the timing excludes compilation. with_geometry: also the
-    observed frames' predicted points and the grounded target (`refine_inputs`), a second program."""
+    (its seconds in `last_compile_s`; loaded from the persistent cache when it holds the program), so the
+    timing excludes compilation. with_geometry: also the observed frames' predicted points and the
+    grounded target (`refine_inputs`), a second program."""
     inputs = {k: batch[k] for k in batch if k in MODEL_KEYS or k.startswith("vlm_")}  # vlm_*: the Flax VLM's
     key = (with_geometry,) + tuple((k, v.shape, str(v.dtype)) for k, v in sorted(inputs.items()))
     self.last_compile_s = 0.0
     if key not in self._compiled:
       hw = "x".join(map(str, inputs["images"].shape[-2:-4:-1]))
       what = "the VLM and the geometric model" if self.flax_vlm else "the geometric model"
-      self._say(f"compiling {what} for {inputs['images'].shape[1]} frames of {hw} px (once per "
-                "input shape; an XLA 'slow_operation_alarm ... Very slow compile?' line meanwhile is only "
-                "its timer) ...")
-      t0 = time.perf_counter()
-      self._compiled[key] = self._jit.lower(self._state, inputs, with_geometry).compile()
-      self.last_compile_s = time.perf_counter() - t0
-      self._say(f"compiled in {self.last_compile_s:.1f} s")
+      with compile_cache.Compiling(f"{what} for {inputs['images'].shape[1]} frames of {hw} px", self.log) as c:
+        self._compiled[key] = self._jit.lower(self._state, inputs, with_geometry).compile()
+      self.last_compile_s = c.seconds
     t0 = time.perf_counter()
     out = jax.block_until_ready(self._compiled[key](self._state, inputs))
     seconds = time.perf_counter() - t0
@@ -518,7 +547,9 @@ class Predictor:
     t0 = time.perf_counter()
     tok = self.vlm.processor.tokenizer
     counts = [len(tok(s.instruction_json(), add_special_tokens=False)["input_ids"]) for s in samples]
-    inputs = flax_kv.host_inputs(self.vlm, samples, self.settings.prompt_order, counts, TEXT_BUCKET)
+    bucket = image_token_bucket(max(self.vlm.policy.tokens(*s.frame_size) for s in samples),
+                                self.settings.vlm_max_tokens)
+    inputs = flax_kv.host_inputs(self.vlm, samples, self.settings.prompt_order, counts, TEXT_BUCKET, bucket)
     seconds = time.perf_counter() - t0
     self._say(f"VLM inputs of {sum(s.num_observed for s in samples)} frames and the instruction (its keys "
               f"and values are computed in the forward): {seconds:.2f} s")
@@ -651,7 +682,7 @@ class Predictor:
         target[:3, 3] *= scale
         observed[:, :3, 3] *= scale
       in_h, in_w = s.frame_size
-      y0, x0, y1, x1 = pipeline.source_window(in_h, in_w, hw)
+      y0, x0, y1, x1 = grids.source_window(in_h, in_w, hw)
       fov_w, fov_h = (float(v) for v in fov[i, -1])
       if req.intrinsics is not None:  # the camera that moves: its own intrinsics, not an estimate
         k = np.asarray(req.intrinsics, np.float64)
@@ -741,7 +772,7 @@ def depth_alignment_scale(depth: np.ndarray, pred_depth: np.ndarray, image_hw: t
   """
   d = np.asarray(depth, np.float32)
   hd, wd = d.shape
-  y0, x0, y1, x1 = pipeline.source_window(hd, wd, model_hw)
+  y0, x0, y1, x1 = grids.source_window(hd, wd, model_hw)
   view = pipeline._resize(d[y0:y1, x0:x1], model_hw, nearest=True)  # the loader's depth resize
   pred = np.asarray(pred_depth, np.float64)
   valid = (view > 0) & np.isfinite(view) & (pred > 1e-6) & np.isfinite(pred)

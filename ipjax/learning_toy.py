@@ -41,7 +41,10 @@ class ToyConfig:
   focal: float = 60.0                 # pixels
   batch: int = 8
   steps: int = 300
-  lr: float = 1e-3
+  # 3e-3, not 1e-3: at 1e-3 the 300 steps ended at 0.60 of the floor (the test's bound) and flipped with
+  # float rounding (0.71 with LLVM's optimisations off); at 3e-3 they end at 0.23-0.28 for seeds 0 and 1
+  # and the control at 1.15-1.36 (measured as the test suite runs, LLVM's optimisations off).
+  lr: float = 3e-3
   eval_samples: int = 64
   seed: int = 0
 

@@ -26,8 +26,12 @@ A model with K > 1 target hypotheses (IPerceiveConfig.target_hypotheses) predict
 `target`; the JSON's `hypotheses` lists all K ranked by score (softmax probability; rank 1 is the target,
 before any refinement), and `--plot` draws the others too.
 
-Progress (each phase and its seconds) and warnings (inputs outside what the model was trained on, a
-degenerate predicted field of view; also in the JSON's `warnings`) go to stderr; stdout is the JSON.
+Progress (each phase and its seconds, a live line while the model compiles) and warnings (inputs outside
+what the model was trained on, a degenerate predicted field of view; also in the JSON's `warnings`) go to
+stderr; stdout is the JSON. The compiled program is kept in a persistent compilation cache
+(`ipjax.compile_cache`: `--compile-cache DIR`, else JAX_COMPILATION_CACHE_DIR, $IPJAX_COMPILE_CACHE or
+~/.cache/ipjax/jax; `--no-compile-cache`), so the next run at the same input shape loads it instead of
+compiling; nearby image sizes share a shape (`ipjax.inference.image_token_bucket`).
 Bad input (an unreadable image, images of different sizes or under 32 px, a missing checkpoint, more
 than 6 images, an empty or over-long instruction...) exits with status 2 and one line naming it.
 """
@@ -44,6 +48,7 @@ import time
 
 import numpy as np
 
+from ipjax import compile_cache
 from ipjax.data.schema import MAX_CONTEXT
 
 MAX_IMAGES = 1 + MAX_CONTEXT
@@ -194,6 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--vlm-dtype", default="fp32", choices=("fp32", "bf16"))
   p.add_argument("--threads", type=int, default=0,
                  help="torch CPU threads for the VLM (0: torch's default; torch backend)")
+  compile_cache.add_arguments(p)
   return p
 
 
@@ -224,7 +230,7 @@ def gather_request(a: argparse.Namespace):
 
 
 def check_checkpoint(path: str) -> None:
-  from convert.iperceive import CONFIG_FILE
+  from ipjax.weights.iperceive import CONFIG_FILE
   if not os.path.isdir(path):
     raise UsageError(f"--checkpoint {path}: no such directory")
   if not os.path.isfile(os.path.join(path, CONFIG_FILE)):
@@ -316,6 +322,7 @@ class Phase:
 
 def main(argv=None) -> int:
   a = build_parser().parse_args(argv)
+  compile_cache.enable(a.compile_cache, a.no_compile_cache)
   t_start = time.perf_counter()
   from ipjax.inference import CheckpointError, InputError, Predictor, load_model, load_vlm, vlm_backend
   try:

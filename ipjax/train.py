@@ -31,14 +31,17 @@ import ml_collections
 import numpy as np
 import optax
 
-from ipjax import geometry, losses, observe, sharding
-from ipjax.checkpoint import TrainCheckpoints, load_params
+from ipjax import compile_cache, geometry, losses, observe, sharding
+from ipjax.builtin_data import BuiltinDataError, ensure_builtin_data
+from ipjax.checkpoint import TrainCheckpoints
 from ipjax.flops import xla_flops
 from ipjax.model.config import GeometryConfig, IPerceiveConfig
+from ipjax.model.inputs import model_inputs
 from ipjax.model.iperceive import IPerceive
 from ipjax.optim import make_train_optimizer, split_by_label
-from ipjax.params import ModuleDef, dotted
-from ipjax.vlm.image_policy import vlm_token_positions
+from ipjax.params import ModuleDef
+from ipjax.posttrain import (VLM_PREFIX, PostTrainingError, export_vlm, init_from_pretrain_checkpoint,
+                             load_vlm_params, split_vlm, vlm_config, vlm_factory)
 
 
 class TrainingError(RuntimeError):
@@ -88,106 +91,6 @@ def model_config(config, kv_manifest: dict | None, vlm_cfg=None) -> IPerceiveCon
     raise TrainingError(f"bad model config: {e}") from None
 
 
-# ============================================================================ built-in data
-
-def oracle_kv_dir(kv_dir: str, kind: str) -> str:
-  return f"{kv_dir.rstrip(os.sep)}_oracle_{kind}"
-
-
-STANDIN_KV_SUFFIX = "_standin"
-
-
-def resolve_builtin_paths(config) -> list:
-  """Where the built-in parts live, set in `config` on every process (process 0 then makes them):
-
-  - `standin.vlm`: the VLM is the semantics stand-in (`vlm_standin.out`) and the sources read its KV
-    (their `kv` + "_standin"), not the tiny random VLM's;
-  - `standin.geometry`: the model starts from the geometry stand-in's Orbax dir (unless
-    `init.vggt_checkpoint` names another);
-  - `oracle_kv`: the sources read an oracle's KV (ipjax/oracle_kv.py) made from theirs.
-
-  Returns the sources' KV directories before the oracle (the VLM's own). Idempotent."""
-  standin = config.get("standin") or {}
-  oracle = config.get("oracle_kv", "")
-  with config.unlocked():
-    if standin.get("vlm"):
-      config.vlm.path = config.vlm_standin.out
-    if standin.get("geometry") and not config.init.vggt_checkpoint:
-      from ipjax.geometry_standin import ORBAX
-      config.init.vggt_checkpoint = os.path.join(config.geometry_standin.out, ORBAX)
-    sources, vlm_kv = [], []
-    for s in config.data.sources:
-      kv = s.get("kv")
-      if kv and config.get("resolved_kv") is None:
-        kv = kv + STANDIN_KV_SUFFIX if standin.get("vlm") else kv
-      vlm_kv.append(kv)
-      sources.append({**s, "kv": oracle_kv_dir(kv, oracle) if kv and oracle else kv})
-    if config.get("resolved_kv") is None:
-      config.resolved_kv = vlm_kv
-      config.data.sources = sources
-  return list(config.resolved_kv)
-
-
-def ensure_builtin_data(config) -> None:
-  """For the synthetic variants: generate the scenes, the VLM (the tiny random one or the semantics
-  stand-in), its KV and the geometry stand-in when they are missing, and any oracle KV
-  (`resolve_builtin_paths` says which)."""
-  syn, vlm = config.synthetic, config.vlm
-  base_kv = resolve_builtin_paths(config)
-  oracle = config.get("oracle_kv", "")
-  standin = config.get("standin") or {}
-  if not syn.generate or jax.process_index() != 0:
-    if oracle and jax.process_index() == 0:
-      _write_oracles(config, base_kv, oracle)
-    return
-  from ipjax.data import synthetic
-  if not os.path.exists(os.path.join(syn.dir, "manifest.json")):
-    print(f"generating {syn.scenes} synthetic scenes into {syn.dir}", flush=True)
-    rc = synthetic.main(["--out", syn.dir, "--scenes", str(syn.scenes), "--samples-per-scene",
-                         str(syn.samples_per_scene), "--width", str(syn.width), "--height", str(syn.height),
-                         "--workers", str(syn.workers), "--seed", str(config.seed)])
-    if rc:
-      raise TrainingError(f"synthetic data generation failed (exit {rc})")
-  if standin.get("vlm"):
-    from ipjax.vlm.grounding import ensure_vlm_standin
-    ensure_vlm_standin(config.vlm_standin, syn.dir, vlm.path, progress=config.log.progress)
-  elif not os.path.exists(os.path.join(vlm.path, "config.json")):
-    if not vlm.tiny_if_missing:
-      raise TrainingError(f"no VLM at {vlm.path!r} (a local Hugging Face Qwen3-VL folder)")
-    from ipjax.vlm.tiny import write_tiny
-    print(f"writing the tiny random Qwen3-VL to {vlm.path}", flush=True)
-    write_tiny(vlm.path, seed=config.seed)
-  from ipjax import precompute
-  for source, kv_dir in zip(config.data.sources, base_kv):
-    if kv_dir:
-      rc = precompute.main(["--vlm", vlm.path, "--data", source["path"], "--out", kv_dir,
-                            "--layers", ",".join(map(str, vlm.layers)), "--dtype", "fp32",
-                            "--threads", str(vlm.threads), "--max-vlm-tokens", str(vlm.max_tokens),
-                            "--min-vlm-tokens", str(vlm.min_tokens), "--quiet",
-                            "--prompt-order", vlm.get("prompt_order", "frames_first")])
-      if rc:
-        raise TrainingError(f"KV precompute for {source['path']} failed (exit {rc})")
-  if oracle:
-    _write_oracles(config, base_kv, oracle)
-  if standin.get("geometry"):
-    from ipjax.geometry_standin import StandinError, ensure_geometry_standin
-    try:
-      ensure_geometry_standin(config.geometry_standin, syn.dir)
-    except StandinError as e:
-      raise TrainingError(str(e)) from None
-
-
-def _write_oracles(config, base_kv: list, kind: str) -> None:
-  from ipjax import oracle_kv
-  for source, kv_dir in zip(config.data.sources, base_kv):
-    if kv_dir and not os.path.exists(os.path.join(source["kv"], "kv_manifest.json")):
-      print(f"writing the {kind} oracle KV of {source['path']} to {source['kv']}", flush=True)
-      try:
-        oracle_kv.write_oracle(source["path"], kv_dir, kind, source["kv"], progress=config.log.progress)
-      except (ValueError, FileNotFoundError) as e:
-        raise TrainingError(f"oracle KV for {source['path']}: {e}") from None
-
-
 def kv_manifest(config) -> dict | None:
   if not config.data.load_kv or in_loop(config):
     return None
@@ -204,33 +107,17 @@ def in_loop(config) -> bool:
 
 
 def data_config(config) -> dict:
-  """The loader's config: `config.data`, plus the VLM folder and image policy when the VLM is in the loop."""
+  """The loader's config: `config.data`, plus the VLM's per-sample inputs when the VLM is in the loop."""
   d = dict(config.data)
   if in_loop(config):
-    d.update(load_kv=False, vlm_path=config.vlm.path, vlm_max_tokens=config.vlm.max_tokens,
-             vlm_min_tokens=config.vlm.min_tokens, vlm_max_seq_len=config.vlm.max_seq_len,
-             vlm_prompt_order=config.vlm.get("prompt_order", "frames_first"))
+    from ipjax.vlm.inloop import LoaderInputs
+    d.update(load_kv=False, sample_inputs=LoaderInputs(
+        config.vlm.path, max_tokens=config.vlm.max_tokens, min_tokens=config.vlm.min_tokens,
+        max_seq_len=config.vlm.max_seq_len, prompt_order=config.vlm.get("prompt_order", "frames_first")))
   return d
 
 
-# ============================================================================ batches -> model
-
-IMAGE_KEYS = {"kv_image_k": "image_k", "kv_image_v": "image_v", "kv_image_mask": "image_valid",
-              "kv_text_k": "text_k", "kv_text_v": "text_v", "kv_text_mask": "text_valid"}
-
-
-def model_inputs(batch: dict, patch: int) -> tuple[jax.Array, jax.Array, dict | None]:
-  """(images in [0, 1], frame_mask, kv) from a pipeline batch (ipjax/data/pipeline.py)."""
-  images = batch["images"]
-  images = images.astype(jnp.float32) / 255.0 if images.dtype == jnp.uint8 else images
-  if "kv_image_k" not in batch:
-    return images, batch["frame_mask"], None
-  kv = {new: batch[old] for old, new in IMAGE_KEYS.items()}
-  grid = (images.shape[2] // patch, images.shape[3] // patch)
-  crop = tuple(batch["crop_box"][..., i:i + 1] for i in range(4))  # each frame's crop of its stored image
-  kv["image_pos"], _ = vlm_token_positions(batch["kv_image_grid"], grid, kv["image_k"].shape[3], crop)
-  return images, batch["frame_mask"], kv
-
+# ============================================================================ batches -> losses
 
 def loss_targets(batch: dict) -> dict:
   """The batch's targets, with world points unprojected from depth when the pipeline left them out."""
@@ -280,16 +167,6 @@ class Run:
   eval_step: object
   tx: optax.GradientTransformation
   vlm_module: ModuleDef | None = None  # the Flax Qwen3-VL when it runs in the step (params under "vlm.")
-
-
-VLM_PREFIX = "vlm."
-
-
-def split_vlm(params: dict) -> tuple[dict, dict]:
-  """{dotted path: array} -> (I-Perceive params, VLM params with the "vlm." prefix removed)."""
-  geo = {k: v for k, v in params.items() if not k.startswith(VLM_PREFIX)}
-  vlm = {k[len(VLM_PREFIX):]: v for k, v in params.items() if k.startswith(VLM_PREFIX)}
-  return geo, vlm
 
 
 def build(config, workdir: str, devices=None, abstract_only: bool = False) -> Run:
@@ -384,8 +261,12 @@ def build(config, workdir: str, devices=None, abstract_only: bool = False) -> Ru
     key = jax.random.fold_in(jax.random.wrap_key_data(state["rng"]), state["step"]) if uses_dropout else None
     if accum == 1:
       (loss, metrics), grads = grad_fn(state["params"], frozen_p, batch, key)
-    else:  # micro-batches: [B, ...] -> [accum, B / accum, ...], gradients averaged
-      micro = jax.tree.map(lambda x: x.reshape((accum, x.shape[0] // accum) + x.shape[1:]), batch)
+    else:  # micro-batches [accum, B / accum, ...], gradients averaged
+      # Strided, not contiguous: micro-batch i takes samples i, i + accum, ..., so every micro-batch keeps
+      # samples on every device of the batch axes (a contiguous split would put micro-batch i on 1/accum of
+      # the devices, and XLA would gather it to all of them before the scan).
+      micro = jax.tree.map(lambda x: jnp.swapaxes(x.reshape((x.shape[0] // accum, accum) + x.shape[1:]), 0, 1),
+                           batch)
       micro_key = lambda i: None if key is None else jax.random.fold_in(key, i)
 
       def body(acc, xs):
@@ -423,111 +304,6 @@ def build(config, workdir: str, devices=None, abstract_only: bool = False) -> Ru
              vlm_module=vlm_module)
 
 
-def vlm_config(config):
-  """The Qwen3-VL architecture of `vlm.path` (its config.json)."""
-  from ipjax.vlm.qwen3vl import Qwen3VLConfig
-  try:
-    return Qwen3VLConfig.from_pretrained(config.vlm.path)
-  except (OSError, ValueError, KeyError) as e:
-    raise TrainingError(f"vlm.path {config.vlm.path!r}: cannot read a Qwen3-VL config.json ({e})") from None
-
-
-def vlm_factory(config, vlm_cfg, model_cfg: IPerceiveConfig, dtype):
-  """The Flax Qwen3-VL of the step: KV of the fused layers, LoRA from `vlm.lora`, the model's dtype/remat."""
-  from ipjax.vlm.lora import LoRAConfig
-  from ipjax.vlm.qwen3vl import Qwen3VL
-  layers = tuple(model_cfg.vlm_layers)
-  if list(layers) != sorted(set(layers)) or layers[-1] >= vlm_cfg.text.num_hidden_layers:
-    raise TrainingError(f"model vlm_layers {list(layers)} must increase and lie below the VLM's "
-                        f"{vlm_cfg.text.num_hidden_layers} decoder layers")
-  try:
-    lora = LoRAConfig.from_mapping(config.vlm.lora)
-  except (TypeError, ValueError) as e:
-    raise TrainingError(f"bad vlm.lora: {e}") from None
-  return lambda rngs: Qwen3VL(vlm_cfg, kv_layers=layers, dtype=dtype, attention_impl=config.model.attention,
-                              remat=config.model.remat, lora=lora, rngs=rngs)
-
-
-def load_vlm_params(config, vlm_abstract, vlm_module: ModuleDef, param_sh: dict) -> dict:
-  """The VLM's parameters under "vlm.", in their shardings: base weights from `vlm.checkpoint` (Orbax, from
-  `python -m convert.qwen3vl`) or imported from the HF folder `vlm.path`, plus fresh adapters (B = 0)."""
-  from ipjax.params import undotted
-  from ipjax.vlm.lora import adapter_state
-  adapters = {dotted(k): v for k, v in adapter_state(vlm_abstract, seed=config.seed).items()}
-  want = {k: v for k, v in vlm_module.shapes().items() if k not in adapters}
-  if config.vlm.checkpoint:
-    abstract = {undotted(k): jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=param_sh[VLM_PREFIX + k])
-                for k, v in want.items()}
-    try:
-      base = {dotted(k): v for k, v in load_params(config.vlm.checkpoint, abstract).items()}
-    except Exception as e:  # noqa: BLE001 -- Orbax raises many types for a missing or mismatched checkpoint
-      raise _restore_error(f"vlm.checkpoint {config.vlm.checkpoint}: cannot restore the VLM weights",
-                           e) from None
-  else:
-    from convert.mapping import ConversionError
-    from convert.qwen3vl import import_hf
-    try:
-      base = {dotted(k): v for k, v in import_hf(config.vlm.path)[0].items()}
-    except (ConversionError, FileNotFoundError, ValueError) as e:
-      raise TrainingError(f"vlm.path {config.vlm.path}: {' '.join(str(e).split())[:400]}") from None
-  missing, extra = sorted(set(want) - set(base)), sorted(set(base) - set(want))
-  if missing or extra:
-    raise TrainingError(f"VLM weights do not match the model: missing {missing[:3]}, unexpected {extra[:3]}")
-  out = {}
-  for k, v in {**base, **adapters}.items():
-    sh = param_sh[VLM_PREFIX + k]
-    out[VLM_PREFIX + k] = v if isinstance(v, jax.Array) and v.sharding == sh else jax.device_put(
-        np.asarray(v, np.float32), sh)
-  n_base, n_lora = sum(int(np.prod(v.shape)) for v in want.values()), sum(v.size for v in adapters.values())
-  print(f"VLM {config.vlm.path or config.vlm.checkpoint}: {n_base:,} base params (frozen), {n_lora:,} LoRA "
-        f"params", flush=True)
-  return out
-
-
-def init_from_pretrain_checkpoint(params: dict, shardings: dict, path: str,
-                                  model_cfg: IPerceiveConfig) -> dict:
-  """Every I-Perceive parameter from a pre-training run's exported `model/` directory (Orbax parameters +
-  model_config.json, as `export_model` writes it), into its sharding; the saved model config must equal
-  this run's."""
-  from convert.iperceive import CONFIG_FILE, read_checkpoint_config
-  from ipjax.model.config import to_dict
-  from ipjax.params import undotted
-  if not os.path.isfile(os.path.join(path, CONFIG_FILE)):
-    raise TrainingError(f"init.pretrain_checkpoint {path}: no {CONFIG_FILE} there (give the model/ "
-                        f"directory a pre-training run exports)")
-  try:
-    saved = read_checkpoint_config(path)
-  except (ValueError, TypeError) as e:
-    raise TrainingError(f"init.pretrain_checkpoint {path}: unreadable model config ({e})") from None
-  as_json = lambda cfg: json.loads(json.dumps(to_dict(cfg)))  # noqa: E731 -- tuples -> lists, as stored
-  diff = _config_diff(as_json(saved), as_json(model_cfg))
-  if diff:
-    raise TrainingError(f"init.pretrain_checkpoint {path}: its model differs from this config's: "
-                        + "; ".join(diff[:5]))
-  geo, _ = split_vlm(params)
-  abstract = {undotted(k): jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=shardings[k])
-              for k, v in geo.items()}
-  try:
-    restored = load_params(path, abstract)
-  except Exception as e:  # noqa: BLE001 -- Orbax raises many types for a missing or damaged checkpoint
-    raise _restore_error(f"init.pretrain_checkpoint {path}: cannot restore the parameters", e) from None
-  print(f"initialised from pre-training checkpoint {path}: {len(restored)} tensors", flush=True)
-  return {**params, **{dotted(k): v for k, v in restored.items()}}
-
-
-def _restore_error(what: str, e: Exception) -> TrainingError:
-  """One line for a failed Orbax restore: what failed, and the first line of Orbax's message."""
-  first = str(e).splitlines()[0][:200] if str(e) else ""
-  return TrainingError(f"{what} ({type(e).__name__}: {first})")
-
-
-def _config_diff(have, want, prefix: str = "") -> list[str]:
-  if isinstance(have, dict) and isinstance(want, dict):
-    return [d for k in sorted(set(have) | set(want))
-            for d in _config_diff(have.get(k), want.get(k), f"{prefix}{k}.")]
-  return [] if have == want else [f"{prefix[:-1]} is {have!r} there, {want!r} here"]
-
-
 def init_from_vggt_checkpoint(module: ModuleDef, params: dict, path: str) -> dict:
   """VGGT's weights (an Orbax checkpoint from `python -m convert.vggt`) into the I-Perceive parameters,
   keeping their shardings; prints the report of copied and new parameters."""
@@ -549,51 +325,12 @@ def export_model(run: "Run", state: dict, directory: str) -> None:
   `ipjax.evaluate` and `python -m convert.to_torch` read them."""
   import shutil
 
-  from convert.iperceive import save_checkpoint
+  from ipjax.weights.iperceive import save_checkpoint
   from ipjax.params import undotted
   if jax.process_index() == 0 and os.path.exists(directory):
     shutil.rmtree(directory)
   geo, _ = split_vlm({**state["params"], **run.frozen})
   save_checkpoint(directory, {undotted(k): v for k, v in geo.items()}, run.model_cfg)
-
-
-def export_vlm(run: "Run", state: dict, workdir: str) -> None:
-  """The post-trained VLM: `WORKDIR/vlm/`, its parameters (base weights and LoRA adapters, the Orbax layout
-  of `python -m convert.qwen3vl`) with `hf_config.json` and `lora.json`; and with `vlm.export_hf`
-  `WORKDIR/vlm_hf/`, the adapters merged into an HF folder (what `ipjax.predict --vlm` takes). The same
-  merge by hand: `python -m convert.qwen3vl --to-hf WORKDIR/vlm OUT --base VLM_DIR --lora-alpha ALPHA`."""
-  import shutil
-
-  from ipjax.checkpoint import save_params
-  from ipjax.params import undotted
-  config = run.config
-  _, vlm = split_vlm({**state["params"], **run.frozen})
-  out = os.path.join(workdir, "vlm")
-  is_main = jax.process_index() == 0
-  if is_main and os.path.exists(out):
-    shutil.rmtree(out)
-  save_params(out, {undotted(k): v for k, v in vlm.items()})
-  with open(os.path.join(config.vlm.path, "config.json")) as f:
-    hf_config = json.load(f)
-  lora = dict(config.vlm.lora)
-  if is_main:
-    with open(os.path.join(out, "hf_config.json"), "w") as f:
-      json.dump(hf_config, f, indent=2)
-    with open(os.path.join(out, "lora.json"), "w") as f:
-      json.dump({**lora, "targets": list(lora["targets"]), "base": os.path.abspath(config.vlm.path)}, f,
-                indent=2)
-  if not config.vlm.export_hf or not is_main:
-    return
-  if jax.process_count() > 1:
-    print(f"multi-host run: merge the adapters with `python -m convert.qwen3vl --to-hf {out} OUT "
-          f"--base {config.vlm.path} --lora-alpha {lora['alpha']}`", flush=True)
-    return
-  from convert.qwen3vl import export_hf
-  hf = os.path.join(workdir, "vlm_hf")
-  if os.path.exists(hf):
-    shutil.rmtree(hf)
-  export_hf({undotted(k): np.asarray(v) for k, v in vlm.items()}, hf_config, hf, base=config.vlm.path,
-            lora_alpha=float(lora["alpha"]) if int(lora["rank"]) > 0 else None)
 
 
 def optimizer_steps(opt_state) -> jax.Array:
@@ -700,7 +437,7 @@ def train(config, workdir: str) -> dict:
       ckpts.save(done, state, train_loader.get_state(), force=done == total)
     export_model(run, state, os.path.join(workdir, "model"))
     if run.vlm_module is not None:
-      export_vlm(run, state, workdir)
+      export_vlm(config, split_vlm({**state["params"], **run.frozen})[1], workdir)
     if is_main:
       observe.plot_metrics(workdir)
   finally:
@@ -757,6 +494,9 @@ def main(argv=None) -> int:
   config_flags.DEFINE_config_file("config", None, "config file, e.g. configs/pretrain.py:tiny",
                                   flag_values=flag_values, lock_config=True)
   flags.DEFINE_string("workdir", None, "where checkpoints, logs and metrics go", flag_values=flag_values)
+  flags.DEFINE_string("compile_cache", None, "persistent compilation cache folder (ipjax.compile_cache)",
+                      flag_values=flag_values)
+  flags.DEFINE_bool("no_compile_cache", False, "compile without the persistent cache", flag_values=flag_values)
   try:
     flag_values(sys.argv if argv is None else ["ipjax.train", *argv])
   except (flags.Error, ValueError, FileNotFoundError, AttributeError) as e:
@@ -770,9 +510,10 @@ def main(argv=None) -> int:
   if not workdir:
     print("ipjax.train: error: --workdir is required", file=sys.stderr)
     return 2
+  compile_cache.enable(flag_values.compile_cache, flag_values.no_compile_cache)
   try:
     metrics = train(config, workdir)
-  except (TrainingError, ValueError, FileNotFoundError, KeyError) as e:
+  except (TrainingError, PostTrainingError, BuiltinDataError, ValueError, FileNotFoundError, KeyError) as e:
     print(f"ipjax.train: error: {str(e).splitlines()[0][:500]}", file=sys.stderr)
     return 1
   print("final: " + ", ".join(f"{k} {v:.4g}" for k, v in sorted(metrics.items())))

@@ -14,6 +14,11 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", "/tmp/ipjax-test-jax-cache")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+# Tiny configs: compiling, not running, is most of every test. LLVM's expensive optimisations are off
+# (about a third less suite time, measured on 2 cores); XLA's own passes and its float semantics (no
+# fast-math either way) are unchanged. Subprocesses inherit the flags; tests that need 8 devices append.
+os.environ["XLA_FLAGS"] = " ".join(filter(None, [
+    os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true"]))
 
 import jax  # noqa: E402
 

@@ -11,7 +11,8 @@ from safetensors import safe_open
 from transformers import Qwen3VLForConditionalGeneration
 
 from convert import qwen3vl as cq
-from convert.mapping import ConversionError
+from ipjax.vlm import hf_checkpoint as wq
+from ipjax.weights.mapping import ConversionError, iter_flax_to_torch
 from ipjax.checkpoint import load_params
 from ipjax.vlm import tiny
 from ipjax.vlm.qwen3vl import Qwen3VLConfig
@@ -22,7 +23,7 @@ torch.set_num_threads(1)
 
 def tensors(folder: str) -> dict[str, np.ndarray]:
   """Every tensor of an HF folder as raw numpy (bf16 stays bf16)."""
-  f = cq.HFFolder(folder)
+  f = wq.HFFolder(folder)
   return {k: f[k] for k in f.shapes}
 
 
@@ -66,16 +67,16 @@ def test_cli_round_trip_is_bit_identical_and_loads_in_transformers(tiny_dir, tmp
 def test_bf16_sharded_untied_round_trip(tmp_path):
   src = write_perturbed_tiny(str(tmp_path / "src"), seed=4, dtype=torch.bfloat16, untied=True,
                              max_shard_size="2MB")
-  assert os.path.isfile(os.path.join(src, cq.INDEX))
-  params, report, cfg = cq.import_hf(src)
+  assert os.path.isfile(os.path.join(src, wq.INDEX))
+  params, report, cfg = wq.import_hf(src)
   assert report["skipped"] == 1 and report["source_dtypes"] == ["bfloat16"]  # lm_head.weight
   assert not cfg.tie_word_embeddings
   with open(os.path.join(src, "config.json")) as f:
     config_dict = json.load(f)
   out = str(tmp_path / "out")
-  info = cq.export_hf(params, config_dict, out, base=src, max_shard_bytes=2 * 2 ** 20)
+  info = wq.export_hf(params, config_dict, out, base=src, max_shard_bytes=2 * 2 ** 20)
   assert info["dtype"] == "bfloat16" and info["shards"] > 1
-  index = json.load(open(os.path.join(out, cq.INDEX)))
+  index = json.load(open(os.path.join(out, wq.INDEX)))
   assert "lm_head.weight" in index["weight_map"]
   assert_same_tensors(tensors(src), tensors(out))
   for name in set(index["weight_map"].values()):
@@ -84,12 +85,12 @@ def test_bf16_sharded_untied_round_trip(tmp_path):
 
 
 def test_mismatch_lists_missing_unexpected_and_misshaped(tiny_dir, tmp_path):
-  folder = cq.HFFolder(tiny_dir)
+  folder = wq.HFFolder(tiny_dir)
   del folder.shapes["model.language_model.layers.7.self_attn.k_norm.weight"]
   folder.shapes["model.visual.blocks.9.norm1.weight"] = (32,)
   folder.shapes["model.visual.merger.linear_fc2.weight"] = (64, 64)
   with pytest.raises(ConversionError) as err:
-    cq.import_hf(folder)
+    wq.import_hf(folder)
   msg = str(err.value)
   assert "1 missing key(s)" in msg and "model.language_model.layers.7.self_attn.k_norm.weight" in msg
   assert "1 unexpected key(s)" in msg and "model.visual.blocks.9.norm1.weight" in msg
@@ -123,7 +124,7 @@ def test_full_size_4b_key_table_equals_transformers(tmp_path):
   state_dict of transformers' model built on the meta device."""
   hf_cfg = tiny.qwen3vl_4b_config()
   cfg = Qwen3VLConfig.from_hf(hf_cfg.to_dict())
-  maps, _ = cq.key_maps(cfg)
+  maps, _ = wq.key_maps(cfg)
   ours = {m.torch_key: m.torch_shape for m in maps}
   assert len(maps) == len(ours)  # each key once
   with torch.device("meta"):
@@ -135,3 +136,52 @@ def test_full_size_4b_key_table_equals_transformers(tmp_path):
   assert ours["model.language_model.layers.35.self_attn.k_proj.weight"] == (1024, 2560)
   assert ours["model.visual.patch_embed.proj.weight"] == (1024, 3, 2, 16, 16)
   assert ours["model.visual.deepstack_merger_list.2.linear_fc2.weight"] == (2560, 4096)
+
+
+def test_bf16_source_stays_bf16_and_round_trips_through_the_cli(tmp_path):
+  """The CLI keeps a bf16 checkpoint bf16 (each leaf built once in its final dtype), equal to the float32
+  import; it restores into float32 targets exactly; the streamed export gives back the source's tensors."""
+  import jax
+
+  from ipjax.checkpoint import ParamReader
+  src = write_perturbed_tiny(str(tmp_path / "src"), seed=5, dtype=torch.bfloat16, max_shard_size="2MB")
+  ck = tmp_path / "ck"
+  assert cq.main([src, str(ck)]) == 0
+  stored = load_params(str(ck))
+  as_f32, _, _ = wq.import_hf(src)
+  assert sorted(stored) == sorted(as_f32)
+  for k, v in stored.items():
+    assert v.dtype == wq.DTYPES["bfloat16"] and np.array_equal(v.astype(np.float32), as_f32[k]), k
+  abstract = {k: jax.ShapeDtypeStruct(v.shape, np.float32) for k, v in as_f32.items()}
+  restored = load_params(str(ck), abstract)  # how post-training restores `vlm.checkpoint`
+  for k, v in restored.items():
+    assert v.dtype == np.float32 and np.array_equal(np.asarray(v), as_f32[k]), k
+  reader = ParamReader(str(ck), batch_bytes=2 ** 20)
+  assert reader.shapes == {k: v.shape for k, v in stored.items()}
+  assert all(np.array_equal(reader[k], stored[k]) for k in reversed(reader.order))  # any order reads right
+  assert cq.main([str(ck), str(tmp_path / "hf"), "--to-hf", "--max-shard-gb", "0.002"]) == 0
+  assert_same_tensors(tensors(src), tensors(str(tmp_path / "hf")))
+
+
+def test_cli_exports_a_lora_checkpoint_merged_leaf_by_leaf(tiny_dir, tmp_path):
+  """--to-hf merges adapters as it streams the checkpoint: equal to merging the whole dict at once."""
+  from ipjax.checkpoint import save_params
+  from ipjax.vlm.lora import merge_lora
+  params, _, _ = wq.import_hf(tiny_dir)
+  rng = np.random.default_rng(0)
+  for name in ("q_proj", "v_proj"):
+    key = ("language_model", "layers", "self_attn", name)
+    n_in, n_out = params[key + ("kernel",)].shape[1:]
+    params[key + ("lora_a",)] = rng.normal(size=(36, n_in, 4)).astype(np.float32)
+    params[key + ("lora_b",)] = rng.normal(size=(36, 4, n_out)).astype(np.float32)
+  save_params(str(tmp_path / "lora"), params)
+  (tmp_path / "lora" / "hf_config.json").write_text(open(os.path.join(tiny_dir, "config.json")).read())
+  assert cq.main([str(tmp_path / "lora"), str(tmp_path / "hf"), "--to-hf", "--lora-alpha", "8"]) == 0
+  expected = dict(iter_flax_to_torch(wq.key_maps(Qwen3VLConfig.from_hf(
+      json.load(open(os.path.join(tiny_dir, "config.json")))))[0], merge_lora(params, 8 / 4)))
+  got = tensors(str(tmp_path / "hf"))
+  assert sorted(got) == sorted(expected)
+  for k, v in got.items():
+    assert v.tobytes() == expected[k].astype(v.dtype).tobytes(), k
+  assert not np.array_equal(got["model.language_model.layers.3.self_attn.q_proj.weight"],
+                            tensors(tiny_dir)["model.language_model.layers.3.self_attn.q_proj.weight"])

@@ -43,7 +43,7 @@ def request_of(sample, **kw):
 
 
 def test_load_model_is_exact_and_strict(dirs, tmp_path):
-  from convert.iperceive import save_checkpoint
+  from ipjax.weights.iperceive import save_checkpoint
   from ipjax.checkpoint import param_dict
   model, cfg = I.load_model(dirs["ckpt"])
   assert cfg == H.tiny_model_config()
@@ -189,6 +189,57 @@ def test_instructions_longer_than_training_are_refused(predictor, samples, monke
   predictor.predict([request_of(s)])  # exactly at the limit is fine
 
 
+NEARBY = ((72, 96), (80, 112))  # (h, w): 112x84 geometric images, 2x3 and 2x4 VLM token grids
+
+
+def nearby_requests() -> dict:
+  rng = np.random.default_rng(0)
+  return {hw: I.Request(images=[rng.integers(0, 256, (*hw, 3), dtype=np.uint8) for _ in range(2)],
+                        instruction="look at the red chair") for hw in NEARBY}
+
+
+def test_nearby_sizes_share_one_program_and_the_compile_is_reported(dirs, predictor):
+  """96x72 and 112x80 frames both become 112x84 geometric images but 2x3 and 2x4 VLM token grids (the tiny
+  policy's 4-16 tokens); padded to one bucket of image tokens (8) they run one compiled program."""
+  model, cfg = I.load_model(dirs["ckpt"])
+  lines = []
+  fresh = I.Predictor(model, cfg, predictor.settings, predictor.vlm, log=lines.append)
+  reqs = nearby_requests()
+  assert [predictor.vlm.policy.tokens(*hw) for hw in reqs] == [6, 8]
+  preds = {hw: fresh.predict([r])[0] for hw, r in reqs.items()}
+  assert len(fresh._compiled) == 1 and preds[NEARBY[1]].timings["compile"] == 0.0
+  assert {p.model_hw for p in preds.values()} == {(84, 112)}
+  [key] = [dict((n, shape) for n, shape, _ in k[1:]) for k in fresh._compiled]
+  assert key["kv_image_k"][3] == 8 and key["kv_image_mask"] == (1, 2, 8)
+  # The progress lines: what is compiled, where it is cached, then compiled or loaded from that cache.
+  folder = os.environ["JAX_COMPILATION_CACHE_DIR"]
+  assert any(l.startswith(f"compiling the geometric model for 2 frames of 112x84 px (cached in {folder} for "
+                          "next time") for l in lines), lines
+  assert sum(l.startswith(("compiled in ", "loaded the compiled program")) for l in lines) == 1
+  # The buckets: a quarter of the budget, capped at it; counts on a bucket (4 for 64x48) keep their padding.
+  assert [I.image_token_bucket(n, 16) for n in (4, 6, 8, 12, 13, 16)] == [4, 8, 8, 12, 16, 16]
+  assert I.image_token_bucket(234, 256) == I.image_token_bucket(252, 256) == 256
+  assert I.image_token_bucket(165, 256) == I.image_token_bucket(192, 256) == 192
+
+
+@pytest.mark.slow  # a second program: the exact padding
+def test_a_bucketed_size_agrees_with_its_exact_padding(predictor):
+  """96x72 frames (6 VLM tokens) padded to the bucket's 8 predict what the exact 6-token padding predicts, up
+  to float32 rounding: only masked padding differs."""
+  req = nearby_requests()[NEARBY[0]]
+  [bucketed] = predictor.predict([req])
+  sample = I.request_sample(req)
+  kvs, _ = predictor.vlm_kv([sample])
+  exact = predictor.batch([sample], kvs)
+  assert exact["kv_image_k"].shape[3] == 8
+  for k in ("kv_image_k", "kv_image_v"):  # [B, L, S, Ti, heads, dim] -> the exact 6 tokens
+    exact[k] = exact[k][:, :, :, :6]
+  exact["kv_image_mask"] = exact["kv_image_mask"][..., :6]
+  out, _ = predictor.forward(exact)
+  alone = predictor._decode(out["pose_enc"][:, -1], (84, 112))[0][0]
+  np.testing.assert_allclose(bucketed.cam_to_world, alone, rtol=1e-4, atol=1e-5)
+
+
 def test_read_pose_accepts_the_common_shapes(tmp_path):
   rng = np.random.default_rng(0)
   q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
@@ -301,8 +352,11 @@ def test_cli_writes_json_and_plot_matching_the_api(files, dirs, predictor, capsy
   # The target's intrinsics are the given ones (cx = 31.19, not the image centre 32).
   assert written["target"]["intrinsics"] == [[46.2, 0, 31.19], [0, 46.2, 24], [0, 0, 1]]
   assert written["target"]["intrinsics_source"] == "given" and written["frames_used"] == 2
-  for phase in ("loading the model", "loading the VLM", "compiled in", "geometric forward", "done in"):
+  for phase in ("loading the model", "loading the VLM", "compiling the geometric model", "geometric forward",
+                "done in"):
     assert phase in captured.err, phase
+  # The test run's compile cache may already hold this program (an earlier run, the API's own compile).
+  assert "compiled in" in captured.err or "loaded the compiled program from the compile cache" in captured.err
   assert all(f"warning: {w}" in captured.err for w in written["warnings"]) and written["warnings"]
   assert os.path.getsize(plot) > 10_000 and cv2.imread(plot) is not None
 

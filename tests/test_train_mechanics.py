@@ -181,7 +181,7 @@ def run_on_8_devices(out: str) -> None:
 
 EIGHT_DEVICE_MAIN = """
 import os, sys
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=8 --xla_cpu_collective_timeout_seconds=1200"
+os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8 --xla_cpu_collective_timeout_seconds=1200"
 os.environ["JAX_PLATFORMS"] = "cpu"
 import jax
 jax.config.update("jax_default_matmul_precision", "highest")

@@ -260,6 +260,25 @@ def test_flax_and_torch_predict_the_same_pose(torch_predictor, flax_predictor, d
   assert_same_pose(ef["cam_to_world"], et["cam_to_world"])
 
 
+def test_nearby_sizes_share_one_flax_program(dirs, flax_predictor):
+  """With the Flax VLM inside the program, 96x72 and 112x80 frames (6 and 8 VLM tokens, one bucket of 8) run
+  one compiled program, and the bucket's padding is masked: the 6-token frames predict what their exact
+  6-token inputs predict."""
+  from tests.test_predict import NEARBY, nearby_requests
+  fresh = I.Predictor(*I.load_model(dirs["ckpt"]), flax_predictor.settings, flax_predictor.vlm)
+  reqs = nearby_requests()
+  preds = {hw: fresh.predict([r])[0] for hw, r in reqs.items()}
+  assert len(fresh._compiled) == 1 and preds[NEARBY[1]].timings["compile"] == 0.0
+  sample = I.request_sample(reqs[NEARBY[0]])
+  tok = fresh.vlm.processor.tokenizer
+  counts = [len(tok(sample.instruction_json(), add_special_tokens=False)["input_ids"])]
+  exact = flax_kv.host_inputs(fresh.vlm, [sample], fresh.settings.prompt_order, counts, I.TEXT_BUCKET)
+  out, _ = fresh.forward(fresh.flax_batch([sample], exact))
+  assert len(fresh._compiled) == 2  # the exact padding is another program: the bucket did pad
+  alone = fresh._decode(out["pose_enc"][:, -1], preds[NEARBY[0]].model_hw)[0][0]
+  np.testing.assert_allclose(preds[NEARBY[0]].cam_to_world, alone, rtol=1e-4, atol=1e-5)
+
+
 # ------------------------------------------------------------------------------------------ without torch
 
 def run_without_torch(args: list[str], tmp_path) -> subprocess.CompletedProcess:

@@ -225,19 +225,21 @@ class VLMInputs:
 
 
 def host_inputs(vlm: FlaxVLM, samples: Sequence, order: str, text_tokens: Sequence[int],
-                text_bucket: int) -> VLMInputs:
+                text_bucket: int, image_tokens: int | None = None) -> VLMInputs:
   """`inloop.sample_inputs` of each sample's observed frames and instruction, padded to shared sizes: S =
   the most observed frames, Ti = the policy's tokens per frame, Tt = the longest instruction rounded up to
   a multiple of `text_bucket` (as the torch backend pads its KV, so both give one program shape), and the
   prompt length L = S (Ti + 2) + the longest instruction + 16 (the turn's tokens) rounded up to a multiple
   of SEQ_BUCKET: the VLM runs over L tokens, so it is not padded to Tt's slack.
 
-  samples: `ipjax.data.schema.Sample`s; text_tokens: each instruction's token count.
+  samples: `ipjax.data.schema.Sample`s; text_tokens: each instruction's token count; image_tokens: pad Ti up to
+  this (the caller's bucket, so nearby frame sizes share one program; padded tokens are masked).
   """
   from ipjax.vlm.inloop import VLMInputSpec, sample_inputs
   policy = vlm.policy
   s, ti, longest = max(x.num_observed for x in samples), max(policy.tokens(*x.frame_size) for x in samples), \
       max(text_tokens)
+  ti = max(ti, image_tokens or 0)
   tt = max(text_bucket, -(-longest // text_bucket) * text_bucket)
   seq = -(-(s * (ti + 2) + longest + 16) // SEQ_BUCKET) * SEQ_BUCKET
   spec = VLMInputSpec(path=vlm.path, max_frames=s, max_image_tokens=ti, max_text_tokens=tt,
