@@ -20,12 +20,15 @@ wants; passing head-major arrays there silently attends over the wrong axis). Im
                 (jax 0.10.2, float32, 16 heads of 64, VGGT-1B's global attention; shared machine, so
                 timings were interleaved and compared within one run): head-major tiles `[B, H, tile, D]`
                 with keys pre-transposed to `[B, H, D, tile]` (a token-major `[B, tile, H, D]` layout ran
-                ~1.4x slower; untransposed keys made the score dot up to ~1.6x slower); tiles of 256 queries x 512
-                keys, each shrunk to a divisor of the token count where one lies within 2x (2632 tokens:
-                188 x 376, no padding and no bias pass; padding to 256 x 512 ran ~1.5x slower); scan loops
-                (unrolling the key loop was slower); the score tile and the probabilities kept out of one
-                fused YNNPACK op by optimisation barriers. The forward ran ~2x (1316 tokens) to ~2.5x (2632)
-                faster than head_major, level with torch's SDPA; at 340 tokens it tied head_major.
+                ~1.4x slower; untransposed keys made the score dot up to ~1.6x slower); tiles of 1024 queries x
+                512 keys, each shrunk to a divisor of the token count where one lies within 2x (2632 tokens:
+                658 x 376, no padding and no bias pass; padding to a full tile ran ~1.5x slower; 256-query
+                tiles ran the forward 15-25% slower, smaller tiles slower still: per-op overhead outweighs
+                keeping a tile in cache); scan loops (unrolling the key loop was slower); the score tile and
+                the probabilities kept out of one fused YNNPACK op by optimisation barriers. The forward ran
+                ~1.6x (1316 tokens) to ~1.8x (2632) faster than head_major but still takes ~2x torch's SDPA
+                (a fused kernel whose per-head tiles stay in cache; a 1316-token score matrix written once
+                to memory already costs XLA more than SDPA's whole forward); at 340 tokens it tied head_major.
 - "auto":       cudnn on GPU for half-precision inputs; on CPU blocked from BLOCKED_MIN_TOKENS (1024) key
                 tokens (VGGT's global attention over 4+ frames of 252 x 252), head_major below (frame
                 attention, short global attention); xla elsewhere (TPU: XLA fuses well; a Pallas splash
@@ -87,7 +90,7 @@ def _chunked(q: Array, k: Array, v: Array, key_mask: Array | None, scale: float)
 # Blocked (flash-style) attention: tiles of BLOCK_Q queries x BLOCK_K keys, an online softmax over the key
 # tiles (running max, running sum, float32 accumulators), the backward recomputing each tile's scores from
 # the saved row max and sum (FlashAttention-2, Dao 2023, Algorithm 2) so no score matrix is ever stored.
-BLOCK_Q = 256
+BLOCK_Q = 1024
 BLOCK_K = 512
 # "auto" on CPU switches from head_major to blocked at this many key tokens (blocked won clearly at 1316,
 # tied at 340).
