@@ -23,8 +23,8 @@ import tempfile
 import numpy as np
 
 from benchmarks.bench_vggt import parse_case
-from benchmarks.common import (guard_line, machine, matmul_gflops, noise_guard, run_worker, table, time_runs,
-                               write_json)
+from benchmarks.common import (add_worker_arguments, guard_line, machine, matmul_gflops, noise_guard, run_as_worker,
+                               run_worker, table, time_runs, write_json)
 
 DEFAULT_CASES = "2x154x210,4x252x252,8x252x252"
 DEFAULT_IMPLS = "xla,head_major,chunked,blocked,auto"
@@ -121,11 +121,9 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument("--reps", type=int, default=5)
   parser.add_argument("--impls", default=DEFAULT_IMPLS, help="comma list of ipjax attention implementations")
   parser.add_argument("--no-backward", action="store_true", help="time the forward only")
-  parser.add_argument("--worker", help=argparse.SUPPRESS)
-  parser.add_argument("--worker-args", default="[]", help=argparse.SUPPRESS)
+  add_worker_arguments(parser)
   args = parser.parse_args(argv)
-  if args.worker:
-    print(json.dumps(WORKERS[args.worker](*json.loads(args.worker_args))))
+  if run_as_worker(args, WORKERS):
     return 0
 
   backward, impls = not args.no_backward, args.impls.split(",")

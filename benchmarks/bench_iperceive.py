@@ -28,8 +28,8 @@ import time
 import numpy as np
 
 from benchmarks.bench_vggt import SMALL, parse_case
-from benchmarks.common import (guard_line, machine, matmul_gflops, noise_guard, peak_rss_gib, run_worker, table,
-                               time_runs, write_json)
+from benchmarks.common import (add_worker_arguments, guard_line, machine, matmul_gflops, noise_guard, peak_rss_gib,
+                               run_as_worker, run_worker, table, time_runs, write_json)
 
 BENCH_FUSION_LAYERS = (0, 1, 3, 4)
 FULL_HW = (392, 518)  # VGGT's 4:3 input (28 x 37 patches)
@@ -255,11 +255,9 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument("--frames", default="1,2,3,4,5",
                       help="observed frame counts for the full-size count ('' = skip)")
   parser.add_argument("--json", default="iperceive.json", help="results file name in benchmarks/results/")
-  parser.add_argument("--worker", help=argparse.SUPPRESS)
-  parser.add_argument("--worker-args", default="[]", help=argparse.SUPPRESS)
+  add_worker_arguments(parser)
   args = parser.parse_args(argv)
-  if args.worker:
-    print(json.dumps(WORKERS[args.worker](*json.loads(args.worker_args))))
+  if run_as_worker(args, WORKERS):
     return 0
 
   def worker(name, *wargs):

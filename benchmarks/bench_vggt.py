@@ -22,8 +22,8 @@ import time
 
 import numpy as np
 
-from benchmarks.common import (guard_line, machine, matmul_gflops, noise_guard, peak_rss_gib, run_worker, table,
-                               time_runs, write_json)
+from benchmarks.common import (add_worker_arguments, guard_line, machine, matmul_gflops, noise_guard, peak_rss_gib,
+                               run_as_worker, run_worker, table, time_runs, write_json)
 
 SMALL = dict(embed_dim=256, dino_depth=4, dino_heads=4, depth=6, num_heads=4, dpt_layers=(1, 3, 4, 5),
              camera_trunk_depth=2, camera_heads=4, dpt_features=64, dpt_out_channels=(32, 64, 128, 128))
@@ -162,11 +162,9 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument("--reps", type=int, default=5)
   parser.add_argument("--attention", default="auto", help="ipjax attention implementation")
   parser.add_argument("--compile-depths", default="6,24", help="depths for the compile-time check ('' = skip)")
-  parser.add_argument("--worker", help=argparse.SUPPRESS)
-  parser.add_argument("--worker-args", default="[]", help=argparse.SUPPRESS)
+  add_worker_arguments(parser)
   args = parser.parse_args(argv)
-  if args.worker:
-    print(json.dumps(WORKERS[args.worker](*json.loads(args.worker_args))))
+  if run_as_worker(args, WORKERS):
     return 0
 
   def worker(name, *wargs):

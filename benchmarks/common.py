@@ -55,6 +55,22 @@ def run_worker(module: str, args: list[str], env: dict | None = None) -> dict:
   return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def add_worker_arguments(parser) -> None:
+  """The hidden `--worker NAME --worker-args JSON` pair a benchmark's parent passes to `run_worker`."""
+  import argparse
+  parser.add_argument("--worker", help=argparse.SUPPRESS)
+  parser.add_argument("--worker-args", default="[]", help=argparse.SUPPRESS)
+
+
+def run_as_worker(args, workers: dict) -> bool:
+  """When this process is a worker, run `workers[args.worker](*args)` and print its JSON (the last line
+  `run_worker` parses); returns whether it was one."""
+  if not args.worker:
+    return False
+  print(json.dumps(workers[args.worker](*json.loads(args.worker_args))))
+  return True
+
+
 def machine() -> dict:
   import numpy
   info = {"python": platform.python_version(), "cpus": os.cpu_count(), "processor": platform.processor(),

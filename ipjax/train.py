@@ -1,4 +1,5 @@
-"""Training I-Perceive: one readable loop.
+"""Training I-Perceive: one readable loop (just over 500 lines on purpose: big_vision's single loop, read
+top to bottom, rather than split across files).
 
     python -m ipjax.train --config configs/pretrain.py:tiny --workdir runs/tiny
     python -m ipjax.train --config configs/pretrain.py --workdir runs/pretrain --config.optim.lr=1e-4

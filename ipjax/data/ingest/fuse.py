@@ -1,6 +1,9 @@
 """Per-scan occupancy from depth fusion: the grid the generation pipeline checks views on and the evaluator
 scores real scans on (paper appendix A.2; VM-F1, feasibility and constraint violation of `ipjax.metrics`).
 
+Over 500 lines on purpose: fusion, the per-voxel instance vote, box fitting and the grid's save/load form
+one on-disk contract (`Occupancy`) that the generator and the evaluator must read the same way.
+
 `fuse(scan, cfg)` reads up to `cfg.max_frames` frames of a `Scan` (evenly spaced over the capture) once
 and builds an `Occupancy` at the metrics' voxel pitch (`VOXEL`, the synthetic grids' own 5 cm):
 

@@ -1,5 +1,9 @@
 """World-model post-training data (paper section 5.1 step (e), appendix A.5): generated videos -> samples.
 
+Over 500 lines on purpose: the whole appendix-A.5 job (video reading, camera recovery through the caller's
+estimator, the target-pose adjustment, failure reasons, resume) kept together so its failure accounting is
+checked in one place.
+
     python -m ipjax.recover_cameras SRC OUT --vggt CKPT [--frames 8] [--workers 2]
 
 (`main` here is that command line; the caller passes the camera estimator, because the data package does
