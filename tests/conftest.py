@@ -23,3 +23,16 @@ os.environ["XLA_FLAGS"] = " ".join(filter(None, [
 import jax  # noqa: E402
 
 jax.config.update("jax_default_matmul_precision", "highest")
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def smoke_pretrain_run(tmp_path_factory):
+  """The work dir of one uninterrupted pre-training smoke run (tests/test_train.py `smoke_config`), shared:
+  the reference of the resume test and the start of post-training (tests/test_posttrain.py). Read only."""
+  from ipjax import train as T
+  from tests.test_train import smoke_config
+  workdir = str(tmp_path_factory.mktemp("smoke_pretrain") / "smoke")
+  T.train(smoke_config(), workdir)
+  return workdir

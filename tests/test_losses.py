@@ -8,6 +8,9 @@ import pytest
 from ipjax import losses as L
 
 CFG = L.LossConfig()
+# total_loss jitted, as the train steps run it: one program per config and shapes instead of hundreds of
+# op-by-op ones (the tests on _fake_outputs_and_batch share it).
+TOTAL_LOSS = jax.jit(L.total_loss, static_argnums=(2, 3))
 
 
 def test_camera_loss_known_offset_and_masking():
@@ -151,14 +154,14 @@ def _fake_outputs_and_batch(rng, b=2, t=3, h=28, w=42):
 
 def test_total_has_every_term_and_finite_gradients():
   outputs, batch = _fake_outputs_and_batch(np.random.default_rng(3))
-  total, metrics = L.total_loss(outputs, batch, CFG, patch=14)
+  total, metrics = TOTAL_LOSS(outputs, batch, CFG, 14)
   for name in L.WEIGHTED_TERMS:
     assert name in metrics and np.isfinite(float(metrics[name])), name
   np.testing.assert_allclose(total, sum(getattr(CFG, n) * metrics[n] for n in L.WEIGHTED_TERMS), rtol=1e-6)
-  grads = jax.grad(lambda o: L.total_loss(o, batch, CFG, 14)[0])(outputs)
+  grads = jax.jit(jax.grad(lambda o: L.total_loss(o, batch, CFG, 14)[0]))(outputs)
   assert all(bool(jnp.isfinite(g).all()) for g in jax.tree.leaves(grads))
   # Weights switch terms off.
-  _, only_cam = L.total_loss(outputs, batch, L.LossConfig(depth=0, point=0, heatmap=0, visibility=0, coord=0, mask=0), 14)
+  _, only_cam = TOTAL_LOSS(outputs, batch, L.LossConfig(depth=0, point=0, heatmap=0, visibility=0, coord=0, mask=0), 14)
   np.testing.assert_allclose(only_cam["total"], only_cam["camera"], rtol=1e-6)
   assert "mask" not in only_cam
 
@@ -166,10 +169,10 @@ def test_total_has_every_term_and_finite_gradients():
 def test_samples_without_target_supervision_do_not_count():
   rng = np.random.default_rng(4)
   outputs, batch = _fake_outputs_and_batch(rng)
-  _, base = L.total_loss(outputs, batch, CFG, 14)
+  _, base = TOTAL_LOSS(outputs, batch, CFG, 14)
   garbage = jax.tree.map(lambda a: a, outputs)
   garbage["mask_logits"] = outputs["mask_logits"].at[1].set(1e4)  # sample 1 has no target mask
   garbage["grounding"] = dict(outputs["grounding"], visibility=outputs["grounding"]["visibility"].at[1].set(1e4))
-  _, moved = L.total_loss(garbage, batch, CFG, 14)
+  _, moved = TOTAL_LOSS(garbage, batch, CFG, 14)
   for k in ("mask", "visibility", "heatmap", "coord"):
     np.testing.assert_allclose(moved[k], base[k], rtol=1e-6, err_msg=k)

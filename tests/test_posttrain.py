@@ -136,11 +136,10 @@ def test_in_loop_kv_equals_the_precomputed_kv():
 
 
 @pytest.fixture(scope="module")
-def pretrained(tmp_path_factory):
-  """A pre-training smoke run's work dir (its exported model/ is the post-training start)."""
-  workdir = str(tmp_path_factory.mktemp("pretrain") / "smoke")
-  T.train(smoke_config(), workdir)
-  return workdir
+def pretrained(smoke_pretrain_run):
+  """A pre-training smoke run's work dir (its exported model/ is the post-training start; tests/conftest.py:
+  the same run is tests/test_train.py's uninterrupted reference)."""
+  return smoke_pretrain_run
 
 
 @pytest.mark.slow

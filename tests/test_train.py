@@ -49,11 +49,11 @@ def losses_by_step(workdir):
 
 
 @pytest.mark.slow
-def test_preempt_crash_corruption_and_resume_give_bit_identical_losses(tmp_path, capsys):
-  """One uninterrupted run against one that is preempted (SIGTERM), killed (no save), and then finds
-  its newest checkpoint damaged: the per-step losses are the same floats."""
-  straight = str(tmp_path / "straight")
-  T.train(smoke_config(), straight)
+def test_preempt_crash_corruption_and_resume_give_bit_identical_losses(smoke_pretrain_run, tmp_path, capsys):
+  """One uninterrupted run (shared with tests/test_posttrain.py: tests/conftest.py) against one that is
+  preempted (SIGTERM), killed (no save), and then finds its newest checkpoint damaged: the per-step losses
+  are the same floats."""
+  straight = smoke_pretrain_run
   resumed = str(tmp_path / "resumed")
   # SIGTERM during step 2: a checkpoint at step 2, clean exit.
   T.train(smoke_config(**{"debug.sigterm_at_step": 1}), resumed)
