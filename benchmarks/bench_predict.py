@@ -133,7 +133,7 @@ def main(argv=None) -> int:
   p.add_argument("--backends", default="torch,flax", help="VLM backends to time, comma-separated")
   p.add_argument("--reps", type=int, default=5)
   p.add_argument("--threads", type=int, default=1, help="torch CPU threads for the VLM (0: torch's default)")
-  p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/predict.json)")
+  p.add_argument("--out", default=None, help="results file name, written into benchmarks/results/ (default predict.json)")
   p.add_argument("--first-call", action="store_true", help=argparse.SUPPRESS)  # the fresh-process worker
   p.add_argument("--cache", default=None, help=argparse.SUPPRESS)
   a = p.parse_args(argv)
