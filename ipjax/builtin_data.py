@@ -13,6 +13,10 @@ import os
 import jax
 
 LOCK_FILE = ".ipjax-builtin-data.lock"
+# KV folders this process has found or made complete: {job: fingerprint of its inputs and outputs}. The
+# precompute job's own check loads the VLM (~7 s on a CPU) only to find nothing to do; a second run in one
+# process (tests, sweeps, evaluation after training) skips it while no file it reads or wrote has changed.
+_KV_UP_TO_DATE: dict[tuple, tuple] = {}
 
 
 class BuiltinDataError(RuntimeError):
@@ -111,15 +115,20 @@ def _ensure(config) -> None:
   from ipjax import precompute
   for source, kv_dir in zip(config.data.sources, base_kv):
     if kv_dir:
+      options = dict(layers=",".join(map(str, vlm.layers)), dtype="fp32", threads=vlm.threads,
+                     max_vlm_tokens=vlm.max_tokens, min_vlm_tokens=vlm.min_tokens,
+                     prompt_order=vlm.get("prompt_order", "frames_first"))
+      job = (*map(os.path.abspath, (vlm.path, source["path"], kv_dir)), tuple(sorted(options.items())))
+      if _KV_UP_TO_DATE.get(job) == _fingerprint(vlm.path, source["path"], kv_dir):
+        continue
       try:
-        summary = precompute.precompute_kv(
-            vlm.path, source["path"], kv_dir, layers=",".join(map(str, vlm.layers)), dtype="fp32",
-            threads=vlm.threads, max_vlm_tokens=vlm.max_tokens, min_vlm_tokens=vlm.min_tokens, quiet=True,
-            prompt_order=vlm.get("prompt_order", "frames_first"))
+        summary = precompute.precompute_kv(vlm.path, source["path"], kv_dir, quiet=True, **options)
       except precompute.FatalError as e:
         raise BuiltinDataError(f"KV precompute for {source['path']} failed: {e}") from None
       if summary.interrupted:
         raise BuiltinDataError(f"KV precompute for {source['path']} was interrupted; rerun to resume")
+      if not summary.bad:
+        _KV_UP_TO_DATE[job] = _fingerprint(vlm.path, source["path"], kv_dir)
   if oracle:
     _write_oracles(config, base_kv, oracle)
   if standin.get("geometry"):
@@ -128,6 +137,21 @@ def _ensure(config) -> None:
       ensure_geometry_standin(config.geometry_standin, syn.dir)
     except StandinError as e:
       raise BuiltinDataError(str(e)) from None
+
+
+def _fingerprint(*dirs: str) -> tuple:
+  """(name, size, mtime) of every file in `dirs` and their sub-folders: changes when any is written,
+  replaced or removed."""
+  out = []
+  for d in dirs:
+    for root, _, files in os.walk(os.path.abspath(d)):
+      for name in sorted(files):
+        try:
+          st = os.stat(os.path.join(root, name))
+        except FileNotFoundError:
+          continue
+        out.append((os.path.join(root, name), st.st_size, st.st_mtime_ns))
+  return tuple(out)
 
 
 def _write_oracles(config, base_kv: list, kind: str) -> None:

@@ -1,4 +1,5 @@
-"""The training loop on the smoke config: resume, preemption, NaN guard, frozen parameters, sharding."""
+"""The training loop on the smoke config: resume, preemption, NaN guard, frozen parameters (sharded steps:
+tests/test_train_mechanics.py)."""
 
 import json
 import os
@@ -11,7 +12,6 @@ from configs.common import FREEZE_DINO
 from configs.pretrain import get_config
 from ipjax import train as T
 from ipjax import builtin_data
-from tests.sharded_utils import assert_8_devices_match_1
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -111,15 +111,6 @@ def test_frozen_parameters_do_not_move_and_have_no_optimizer_state(tmp_path):
   assert "fusion.q_proj.kernel" in moved and "aggregator.frame_blocks.attn.qkv.kernel" in moved
 
 
-@pytest.mark.slow
-def test_8_devices_2x2x2_match_1_device():
-  """data x fsdp x tensor = 2 x 2 x 2 on 8 fake CPU devices against 1 device: losses and parameters after
-  3 steps agree to float32 reduction-order noise (rtol 1e-4)."""
-  builtin_data.ensure_builtin_data(smoke_config())
-  assert_8_devices_match_1("from tests.test_train import smoke_config", 'smoke_config(**{"data.batch_size": 4})',
-                           3, ("fusion.q_proj.kernel", "aggregator.frame_blocks.mlp.fc1.kernel",
-                               "camera_head.pose_branch.fc2.bias"), "aggregator.frame_blocks.mlp.fc1.kernel")
-
 
 def test_builtin_data_is_found_from_another_directory_by_its_paths(tmp_path, monkeypatch):
   """The built-in parts live where the config's paths say, relative to the working directory (README
@@ -144,6 +135,7 @@ def test_builtin_data_is_found_from_another_directory_by_its_paths(tmp_path, mon
   calls = []
   monkeypatch.setattr(precompute, "precompute_kv",
                       lambda vlm, data, out, **kw: calls.append(out) or real_precompute(vlm, data, out, **kw))
+  monkeypatch.setattr(builtin_data, "_KV_UP_TO_DATE", {})  # as in a new process
   builtin_data.ensure_builtin_data(moved)
   assert calls == [moved.data.sources[0]["kv"]]  # it resumes the KV job, which finds everything done
   assert not os.listdir(tmp_path)  # nothing written where it runs
@@ -155,3 +147,20 @@ def test_epoch_schedule_counts_the_train_split():
   from ipjax.data import records
   n = len(records.open_split(config.synthetic.dir, "train"))
   assert T._split_count(config.synthetic.dir, "train") == n > 0
+
+
+def test_builtin_kv_is_checked_once_per_process_until_a_file_changes(monkeypatch):
+  """The second run in a process does not start the precompute job (which loads the VLM to find nothing to
+  do) while nothing it reads or wrote changed; once a KV file changes it checks again."""
+  from ipjax import precompute
+  config = smoke_config()
+  builtin_data.ensure_builtin_data(config)
+  calls, real = [], precompute.precompute_kv
+  monkeypatch.setattr(precompute, "precompute_kv", lambda *a, **k: calls.append(a) or real(*a, **k))
+  builtin_data.ensure_builtin_data(smoke_config())
+  assert calls == []
+  stat = os.stat(os.path.join(config.data.sources[0]["kv"], "kv_manifest.json"))
+  os.utime(os.path.join(config.data.sources[0]["kv"], "kv_manifest.json"),
+           ns=(stat.st_atime_ns, stat.st_mtime_ns + 1000))
+  builtin_data.ensure_builtin_data(smoke_config())
+  assert len(calls) == 1

@@ -16,8 +16,8 @@ time and no mechanism these tests look at). Compile time dominates (10-20 s per 
 so every program is compiled once, and those this module compiles itself (train steps, gradients) at
 XLA backend optimisation level 0: codegen only, though float32 rounding may differ from the default
 level, so every comparison is between programs compiled alike (the builds' initialisation always at
-the default level). Accumulation is checked on the 1 x 8 mesh only: tests/test_train.py already
-compares 8 devices with 1 without it, and a 1-device accumulation step would cost one more compile.
+the default level). Accumulation is checked on the 1 x 8 mesh only (a 1-device accumulation step would
+cost one more compile); the plain step on data x fsdp x tensor = 2 x 2 x 2.
 """
 
 from __future__ import annotations
@@ -139,9 +139,10 @@ def run_on_8_devices(out: str) -> None:
   """The 8-device half, in a process started with 8 fake CPU devices; writes its results under `out`.
 
   Builds the run on 1 device, on a 1 x 8 mesh (fsdp 8: parameters and batch split 8 ways) with
-  accum_steps 2, and on a 2 x 4 mesh (data 2, tensor 4). Writes each build's initial parameters; the
-  1 x 8 run's state after one step on `full_frame_batch`, its metrics and the collectives that move
-  images in its compiled step; and that state restored from a checkpoint onto the 2 x 4 mesh and onto
+  accum_steps 2, on a 2 x 4 mesh (data 2, tensor 4) and on a 2 x 2 x 2 mesh (data, fsdp and tensor 2
+  each). Writes each build's initial parameters; the state after one step on `full_frame_batch` of the
+  1 x 8 run and of the 2 x 2 x 2 run, their metrics, and the collectives that move images in the 1 x 8
+  run's compiled step; and the 1 x 8 state restored from a checkpoint onto the 2 x 4 mesh and onto
   1 device, with the leaves not in the target's sharding.
   """
   from ipjax.checkpoint import TrainCheckpoints
@@ -149,8 +150,9 @@ def run_on_8_devices(out: str) -> None:
   assert len(devices) == 8, devices
   meshes = {"1": ({"data": 1, "fsdp": 1, "tensor": 1}, devices[:1], 1),
             "1x8": ({"data": 1, "fsdp": 8, "tensor": 1}, devices, ACCUM),
-            "2x4": ({"data": 2, "fsdp": 1, "tensor": 4}, devices, 1)}
-  runs, report = {}, {"specs": {}, "restored": {}}
+            "2x4": ({"data": 2, "fsdp": 1, "tensor": 4}, devices, 1),
+            "2x2x2": ({"data": 2, "fsdp": 2, "tensor": 2}, devices, 1)}
+  runs, report = {}, {"specs": {}, "restored": {}, "metrics": {}}
   for name, (mesh, devs, accum) in meshes.items():
     config = mechanics_config(**{"optim.accum_steps": accum})
     config.mesh.update(mesh)
@@ -158,7 +160,9 @@ def run_on_8_devices(out: str) -> None:
     np.savez(os.path.join(out, f"init_{name}.npz"), **flat(runs[name].state["params"]))
     report["specs"][name] = {k: str(s.spec) for k, s in runs[name].state_shardings["params"].items()}
   batch = full_frame_batch(runs["1x8"].config)
-  state, report["metrics"], hlo = one_step(runs["1x8"], batch)
+  state_3d, report["metrics"]["2x2x2"], _ = one_step(runs["2x2x2"], batch)
+  np.savez(os.path.join(out, "step_2x2x2.npz"), **flat(state_3d))
+  state, report["metrics"]["1x8"], hlo = one_step(runs["1x8"], batch)
   report["collectives"] = batch_collectives(hlo, batch)
   np.savez(os.path.join(out, "step_1x8.npz"), **flat(state))
   ckpt_dir = os.path.join(out, "checkpoints")
@@ -411,7 +415,17 @@ def test_accumulation_equals_one_big_batch(reference, eight):
   assert not np.array_equal(batch["images"][:BATCH // 2], batch["images"][BATCH // 2:])
   assert reference["metrics"]["finite"] == 1.0
   assert reference["metrics"]["grad_norm"] > reference["config"].optim.clip_norm  # moments hold g / |g|
-  _assert_same_step(eight["report"]["metrics"], eight["step_1x8"], reference, "accum 2 on 1 x 8")
+  _assert_same_step(eight["report"]["metrics"]["1x8"], eight["step_1x8"], reference, "accum 2 on 1 x 8")
+
+
+@pytest.mark.slow
+def test_data_fsdp_and_tensor_parallel_step_equals_1_device(reference, eight):
+  """One step on data x fsdp x tensor = 2 x 2 x 2 (batch split over data and fsdp, parameters over fsdp
+  and tensor) against the same step on 1 device: loss terms, gradient norm and new state to float32
+  summation-order noise; the trainable parameters really are split over fsdp and tensor."""
+  spec = eight["report"]["specs"]["2x2x2"]["aggregator.frame_blocks.mlp.fc1.kernel"]
+  assert "fsdp" in spec and "tensor" in spec, spec
+  _assert_same_step(eight["report"]["metrics"]["2x2x2"], eight["step_2x2x2"], reference, "2 x 2 x 2")
 
 
 @pytest.mark.slow
@@ -425,12 +439,12 @@ def test_accumulation_keeps_each_micro_batch_spread_over_the_batch_axes(eight):
 
 @pytest.mark.slow
 def test_initialisation_is_the_same_on_every_mesh(reference, eight):
-  """Parameters initialised in their shardings on 1 device, 1 x 8 (fsdp) and 2 x 4 (data x tensor) are
+  """Parameters initialised in their shardings on 1 device, 1 x 8 (fsdp), 2 x 4 (data x tensor) and 2 x 2 x 2 are
   bit-identical to this process's 1-device initialisation; the meshes really lay them out differently."""
   specs = eight["report"]["specs"]
   key = "aggregator.frame_blocks.mlp.fc1.kernel"
   assert specs["1"][key] != specs["1x8"][key] != specs["2x4"][key], [specs[m][key] for m in specs]
-  for name in ("1", "1x8", "2x4"):
+  for name in ("1", "1x8", "2x4", "2x2x2"):
     init = eight[f"init_{name}"]
     assert init.keys() == reference["init"].keys()
     for k, v in reference["init"].items():
