@@ -2,7 +2,7 @@
 
 CPU only, float32 matmuls at full precision so parity tests compare like with like. Tests that need
 8 devices start a subprocess with XLA_FLAGS=--xla_force_host_platform_device_count=8 (see
-tests/helpers.py) instead of changing this process.
+tests/test_train_mechanics.py) instead of changing this process.
 """
 
 import os
