@@ -119,7 +119,7 @@ def _ensure(config) -> None:
                      max_vlm_tokens=vlm.max_tokens, min_vlm_tokens=vlm.min_tokens,
                      prompt_order=vlm.get("prompt_order", "frames_first"))
       job = (*map(os.path.abspath, (vlm.path, source["path"], kv_dir)), tuple(sorted(options.items())))
-      if _KV_UP_TO_DATE.get(job) == _fingerprint(vlm.path, source["path"], kv_dir):
+      if job in _KV_UP_TO_DATE and _KV_UP_TO_DATE[job] == _fingerprint(*job[:3]):
         continue
       try:
         summary = precompute.precompute_kv(vlm.path, source["path"], kv_dir, quiet=True, **options)
@@ -128,7 +128,7 @@ def _ensure(config) -> None:
       if summary.interrupted:
         raise BuiltinDataError(f"KV precompute for {source['path']} was interrupted; rerun to resume")
       if not summary.bad:
-        _KV_UP_TO_DATE[job] = _fingerprint(vlm.path, source["path"], kv_dir)
+        _KV_UP_TO_DATE[job] = _fingerprint(*job[:3])
   if oracle:
     _write_oracles(config, base_kv, oracle)
   if standin.get("geometry"):
@@ -144,7 +144,7 @@ def _fingerprint(*dirs: str) -> tuple:
   replaced or removed."""
   out = []
   for d in dirs:
-    for root, _, files in os.walk(os.path.abspath(d)):
+    for root, _, files in os.walk(d):
       for name in sorted(files):
         try:
           st = os.stat(os.path.join(root, name))

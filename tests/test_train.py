@@ -111,7 +111,6 @@ def test_frozen_parameters_do_not_move_and_have_no_optimizer_state(tmp_path):
   assert "fusion.q_proj.kernel" in moved and "aggregator.frame_blocks.attn.qkv.kernel" in moved
 
 
-
 def test_builtin_data_is_found_from_another_directory_by_its_paths(tmp_path, monkeypatch):
   """The built-in parts live where the config's paths say, relative to the working directory (README
   "Train"): run from elsewhere with the paths pointing at the existing data, nothing is regenerated."""
@@ -159,8 +158,8 @@ def test_builtin_kv_is_checked_once_per_process_until_a_file_changes(monkeypatch
   monkeypatch.setattr(precompute, "precompute_kv", lambda *a, **k: calls.append(a) or real(*a, **k))
   builtin_data.ensure_builtin_data(smoke_config())
   assert calls == []
-  stat = os.stat(os.path.join(config.data.sources[0]["kv"], "kv_manifest.json"))
-  os.utime(os.path.join(config.data.sources[0]["kv"], "kv_manifest.json"),
-           ns=(stat.st_atime_ns, stat.st_mtime_ns + 1000))
+  manifest = os.path.join(config.data.sources[0]["kv"], "kv_manifest.json")
+  stat = os.stat(manifest)
+  os.utime(manifest, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1000))
   builtin_data.ensure_builtin_data(smoke_config())
   assert len(calls) == 1
